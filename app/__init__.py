@@ -1,0 +1,1 @@
+"""The fuzzyforce application: command line, control loop host, web console."""

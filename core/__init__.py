@@ -1,0 +1,1 @@
+"""Pure numerics of the dynamic fuzzy force field: no I/O, no clock, no threads."""

@@ -1,0 +1,33 @@
+# The fuzzyforce console on simulated devices.
+# Build from the repository root:  docker build -f docker/Dockerfile -t fuzzyforce .
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# libusb for real devices passed through with --device; harmless on simulated ones.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libusb-1.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+
+RUN useradd --create-home --uid 1000 fuzzyforce
+WORKDIR /opt/fuzzyforce
+
+COPY pyproject.toml README.md ./
+COPY core ./core
+COPY drivers ./drivers
+COPY app ./app
+COPY static ./static
+RUN python -m pip install . && rm -rf /opt/fuzzyforce/build
+
+USER fuzzyforce
+WORKDIR /home/fuzzyforce
+
+# 8000: the console (FastAPI, which also proxies the viser view); 8080: viser itself.
+EXPOSE 8000 8080
+
+# Bound to 0.0.0.0 the console requires a token; it is printed at start
+# (`token: ...`) or can be fixed with FUZZYFORCE_TOKEN.
+CMD ["fuzzyforce", "serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080"]

@@ -1,0 +1,19 @@
+# docker compose -f docker/compose.yaml up --build
+services:
+  console:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: fuzzyforce:latest
+    ports:
+      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:8080:8080"
+    environment:
+      # Leave empty to have a token generated and printed at start.
+      FUZZYFORCE_TOKEN: "${FUZZYFORCE_TOKEN:-}"
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+      interval: 10s
+      timeout: 3s
+      retries: 3

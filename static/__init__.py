@@ -1,0 +1,1 @@
+"""The console's static web files (served by the app at /)."""
