@@ -37,7 +37,9 @@ def threshold(sigma: ArrayLike, delta_f: ArrayLike) -> FloatArray:
     return np.asarray(s_a * np.sqrt(2.0 * np.log(1.0 / d_a)), dtype=np.float64)
 
 
-def overlap(separation: ArrayLike, sigma_obstacle: ArrayLike, sigma_component: ArrayLike) -> FloatArray:
+def overlap(
+    separation: ArrayLike, sigma_obstacle: ArrayLike, sigma_component: ArrayLike
+) -> FloatArray:
     """Eq. 3 in closed form: the largest field value where the two fields are equal.
 
     Between the two centres the fields cross where ``|p - k| / sk = |c - p| / sc``;
@@ -60,5 +62,5 @@ def overlap(separation: ArrayLike, sigma_obstacle: ArrayLike, sigma_component: A
 
 
 def range_for_floor(sigma_sum: ArrayLike, floor: ArrayLike) -> FloatArray:
-    """Separation beyond which the overlap of fields with ``sk + sc = sigma_sum`` is below ``floor``."""
+    """Separation beyond which the overlap for ``sk + sc = sigma_sum`` is below ``floor``."""
     return threshold(sigma_sum, floor)

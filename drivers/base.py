@@ -12,7 +12,7 @@ the console, with the same code.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 
 
-class LinkState(str, Enum):
+class LinkState(StrEnum):
     """Connection state of a device, as shown in the console."""
 
     DISCONNECTED = "disconnected"
