@@ -1,0 +1,417 @@
+"""A simulated Novint Falcon: the device's workspace and force limit, and a hand holding it.
+
+:class:`SimFalcon` implements :class:`drivers.base.HapticDevice`. What moves the grip is
+a *hand*: an :class:`~drivers.operator_model.OperatorModel` (a model of a person, for
+headless experiments), a :class:`ScriptedHand` (a trajectory ``f(t)``, for the console's
+demo mode), or nothing (the grip rests where it is).
+
+Time: :meth:`SimFalcon.exchange` advances the hand on a fixed grid of internal steps
+(1 ms by default) from the previous call's time up to ``now_s``, so a run is the same
+however the caller spaces its calls, and works on simulated or wall-clock time alike.
+
+Frame: the device frame of libnifalcon (x right, y up, z towards the user), metres.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from drivers.base import DeviceError, DeviceInfo, HapticReading, LinkState
+from drivers.operator_model import OperatorModel
+
+FloatArray = NDArray[np.float64]
+
+# Centre of the Falcon's usable workspace in its own frame (libnifalcon's z is the
+# distance out from the body; 0.125 m is the middle of the grip's travel).
+FALCON_CENTRE_IN_DEVICE = (0.0, 0.0, 0.125)
+# About 10 cm a side (the "4 inch cube" of the specification).
+FALCON_HALF_EXTENT_M = 0.05
+# The device's peak force is a little over 8.9 N; CHAI3D's profile uses 8 N.
+FALCON_PEAK_FORCE_N = 8.9
+FALCON_DEFAULT_MAX_FORCE_N = 8.0
+
+
+class SimFalconError(ValueError):
+    """A bad argument to the simulated Falcon; the message names the field and the reason."""
+
+
+class Hand(Protocol):
+    """Whatever holds (or drives) the simulated grip."""
+
+    @property
+    def position_in_device(self) -> FloatArray:
+        """(3,) grip position, device frame, metres."""
+        ...
+
+    def step(
+        self, dt_s: float, force_n: ArrayLike, seen_tip_in_device: ArrayLike | None = None
+    ) -> FloatArray:
+        """Advance by ``dt_s`` under the device force ``force_n`` (3,), newtons."""
+        ...
+
+    def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
+        """Clip to the mechanical limits (box corners, metres); True if it was outside."""
+        ...
+
+
+Trajectory = Callable[[float], ArrayLike]
+
+
+def lissajous(
+    centre_in_device: ArrayLike = FALCON_CENTRE_IN_DEVICE,
+    amplitude_m: ArrayLike = (0.03, 0.02, 0.015),
+    freq_hz: ArrayLike = (0.10, 0.13, 0.07),
+    phase_rad: ArrayLike = (0.0, math.pi / 2.0, 0.0),
+) -> Trajectory:
+    """A slow Lissajous figure, ``centre + amplitude * sin(2 pi f t + phase)`` per axis.
+
+    Args:
+        centre_in_device: (3,) centre, device frame, metres.
+        amplitude_m: (3,) amplitude per axis, metres.
+        freq_hz: (3,) frequency per axis, Hz.
+        phase_rad: (3,) phase per axis, radians.
+
+    Returns:
+        ``f(t_s) -> (3,)`` position in the device frame, metres.
+    """
+    arrays = {}
+    for name, value in (
+        ("centre_in_device", centre_in_device),
+        ("amplitude_m", amplitude_m),
+        ("freq_hz", freq_hz),
+        ("phase_rad", phase_rad),
+    ):
+        a = np.array(value, dtype=np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise SimFalconError(f"{name}: expected 3 finite numbers, got {value!r}")
+        arrays[name] = a
+    c, amp, w, ph = (
+        arrays["centre_in_device"],
+        arrays["amplitude_m"],
+        2.0 * np.pi * arrays["freq_hz"],
+        arrays["phase_rad"],
+    )
+
+    def f(t_s: float) -> FloatArray:
+        return np.asarray(c + amp * np.sin(w * t_s + ph), dtype=np.float64)
+
+    return f
+
+
+class ScriptedHand:
+    """A hand that moves the grip along ``trajectory(t)``, ignoring force (demo mode).
+
+    Args:
+        trajectory: ``f(t_s) -> (3,)`` grip position, device frame, metres; ``t_s``
+            counts from 0 at the first exchange.
+    """
+
+    def __init__(self, trajectory: Trajectory) -> None:
+        self._f = trajectory
+        self.t_s = 0.0
+        self._x = self._evaluate(0.0)
+
+    def _evaluate(self, t_s: float) -> tuple[float, float, float]:
+        x = _floats3(self._f(t_s), "trajectory")
+        if not all(math.isfinite(c) for c in x):
+            raise SimFalconError(f"trajectory: f({t_s}) must give 3 finite metres, got {x!r}")
+        return x
+
+    @property
+    def position_in_device(self) -> FloatArray:
+        """(3,) grip position, device frame, metres."""
+        return np.array(self._x, dtype=np.float64)
+
+    def step(
+        self, dt_s: float, force_n: ArrayLike, seen_tip_in_device: ArrayLike | None = None
+    ) -> FloatArray:
+        """Advance the script by ``dt_s``; force and tip are ignored."""
+        x = self._evaluate(self.t_s + dt_s)
+        self.t_s += dt_s
+        self._x = x
+        return np.array(x, dtype=np.float64)
+
+    def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
+        """Clip the scripted position to the box; True if it was outside."""
+        x = self._x
+        clipped = tuple(
+            min(max(x[i], float(lo_in_device[i])), float(hi_in_device[i])) for i in range(3)
+        )
+        if clipped == x:
+            return False
+        self._x = (clipped[0], clipped[1], clipped[2])
+        return True
+
+
+def _vec3(value: ArrayLike, name: str) -> FloatArray:
+    try:
+        a = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SimFalconError(f"{name}: expected 3 numbers, got {value!r}") from None
+    if a.shape != (3,):
+        raise SimFalconError(f"{name}: expected shape (3,), got {a.shape}")
+    return a
+
+
+def _floats3(value: ArrayLike, name: str) -> tuple[float, float, float]:
+    """Three floats (possibly non-finite) from a (3,) array-like; the exchange's hot path."""
+    comps = value.tolist() if isinstance(value, np.ndarray) and value.shape == (3,) else None
+    if comps is None:
+        comps = _vec3(value, name).tolist()
+    return (float(comps[0]), float(comps[1]), float(comps[2]))
+
+
+class SimFalcon:
+    """A simulated Falcon (implements :class:`drivers.base.HapticDevice`).
+
+    Args:
+        hand: what holds the grip (an operator model, a scripted hand) or None.
+        max_force_n: force limit, newtons, in (0, 8.9]; the magnitude of every
+            commanded force is clamped to it, direction kept.
+        centre_in_device: (3,) workspace centre, device frame, metres.
+        half_extent_m: half the side of the (box) workspace, metres.
+        substep_s: internal integration step, seconds, in (0, 1e-3].
+        max_gap_s: a longer pause between exchanges is not simulated (only this much
+            is; the time base then skips), so a stalled wall-clock loop cannot stall
+            the simulation catching up.
+        name: shown in the console.
+
+    Attributes:
+        nan_force_count: exchanges whose force had a non-finite entry (applied as zero).
+        clamped_force_count: exchanges whose force exceeded ``max_force_n``.
+        clip_count: internal steps in which the grip hit the workspace limits.
+        skipped_s: simulated time skipped over because of gaps > ``max_gap_s``.
+        buttons: button mask reported in readings (settable, for tests and demos).
+    """
+
+    def __init__(
+        self,
+        hand: Hand | None = None,
+        *,
+        max_force_n: float = FALCON_DEFAULT_MAX_FORCE_N,
+        centre_in_device: ArrayLike = FALCON_CENTRE_IN_DEVICE,
+        half_extent_m: float = FALCON_HALF_EXTENT_M,
+        substep_s: float = 1e-3,
+        max_gap_s: float = 0.5,
+        name: str = "Simulated Falcon",
+    ) -> None:
+        if not (math.isfinite(max_force_n) and 0.0 < max_force_n <= FALCON_PEAK_FORCE_N):
+            raise SimFalconError(
+                f"max_force_n: must be in (0, {FALCON_PEAK_FORCE_N}] N, got {max_force_n!r}"
+            )
+        if not (math.isfinite(half_extent_m) and half_extent_m > 0.0):
+            raise SimFalconError(f"half_extent_m: must be > 0, got {half_extent_m!r}")
+        if not (math.isfinite(substep_s) and 0.0 < substep_s <= 1e-3):
+            raise SimFalconError(f"substep_s: must be in (0, 1e-3] s, got {substep_s!r}")
+        if not (math.isfinite(max_gap_s) and max_gap_s >= substep_s):
+            raise SimFalconError(f"max_gap_s: must be >= substep_s, got {max_gap_s!r}")
+        centre = _vec3(centre_in_device, "centre_in_device")
+        if not np.all(np.isfinite(centre)):
+            raise SimFalconError(f"centre_in_device: must be finite, got {centre_in_device!r}")
+
+        self.info = DeviceInfo(name=name, kind="sim_falcon", detail="simulated")
+        self.max_force_n = float(max_force_n)
+        self.centre_in_device: FloatArray = centre
+        self.lo_in_device: FloatArray = centre - half_extent_m
+        self.hi_in_device: FloatArray = centre + half_extent_m
+        self.substep_s = float(substep_s)
+        self.max_gap_s = float(max_gap_s)
+
+        self.leds = 0
+        self.buttons = 0
+        self.nan_force_count = 0
+        self.clamped_force_count = 0
+        self.clip_count = 0
+        self.skipped_s = 0.0
+
+        self._hand: Hand | None = None
+        self._rest_m: FloatArray = centre.copy()
+        self._force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._tip_in_device: tuple[float, float, float] | None = None
+        # The box corners as float tuples, for the per-step mechanical stop.
+        self._lo_t = (
+            float(self.lo_in_device[0]),
+            float(self.lo_in_device[1]),
+            float(self.lo_in_device[2]),
+        )
+        self._hi_t = (
+            float(self.hi_in_device[0]),
+            float(self.hi_in_device[1]),
+            float(self.hi_in_device[2]),
+        )
+        self._t0_s: float | None = None  # time base of the step grid
+        self._steps_done = 0
+        self._last_now_s: float | None = None
+        if hand is not None:
+            self.attach_operator(hand)
+
+    # --- HapticDevice ---------------------------------------------------------
+
+    def open(self) -> None:
+        """Mark the device connected; there is nothing to load."""
+        self.info.state = LinkState.CONNECTED
+        self.info.detail = "simulated"
+
+    def close(self) -> None:
+        """Zero the force and disconnect. Safe to call twice."""
+        self._force_n = (0.0, 0.0, 0.0)
+        self.info.state = LinkState.DISCONNECTED
+
+    def set_leds(self, mask: int) -> None:
+        """Remember the LED mask (0x02 green, 0x04 blue, 0x08 red)."""
+        if isinstance(mask, bool) or not isinstance(mask, int) or mask & ~0x0E:
+            raise SimFalconError(f"mask: expected an int using bits 0x02|0x04|0x08, got {mask!r}")
+        self.leds = mask
+
+    def exchange(self, force_n: FloatArray, now_s: float) -> HapticReading:
+        """Apply the previous force up to ``now_s``, latch the new force, read the grip.
+
+        As on the real device, the force sent in one exchange acts until the next: the
+        hand is advanced from the previous call's time to ``now_s`` under the force
+        latched last time, then ``force_n`` (clamped) is latched. The first call only
+        starts the time base.
+
+        Args:
+            force_n: (3,) force, device frame, newtons. A non-finite entry makes the
+                whole force zero (and is counted); the magnitude is clamped to
+                ``max_force_n``.
+            now_s: loop time, seconds; must not go backwards.
+
+        Returns:
+            The grip position at the last internal step at or before ``now_s``.
+
+        Raises:
+            DeviceError: the device is not open.
+            SimFalconError: ``force_n`` is not (3,), or ``now_s`` is not finite or goes
+                backwards; nothing is changed.
+        """
+        if self.info.state is not LinkState.CONNECTED:
+            raise DeviceError("simulated Falcon is not open: call open() first")
+        f = _floats3(force_n, "force_n")
+        if not math.isfinite(now_s):
+            raise SimFalconError(f"now_s: must be finite, got {now_s!r}")
+        if self._last_now_s is not None and now_s < self._last_now_s:
+            raise SimFalconError(
+                f"now_s: went backwards ({now_s!r} < previous {self._last_now_s!r})"
+            )
+
+        if self._t0_s is None:
+            self._t0_s = float(now_s)
+            self._steps_done = 0
+        else:
+            self._advance_to(float(now_s))
+        self._update_rate(float(now_s))
+        self._last_now_s = float(now_s)
+        self._force_n = self._condition_force(f)
+        return HapticReading(
+            position_m=self.position_in_device, buttons=self.buttons, homed=True, t_s=now_s
+        )
+
+    # --- simulation -----------------------------------------------------------
+
+    def attach_operator(self, hand: Hand | None) -> None:
+        """Give the grip to ``hand`` (an operator model or a scripted hand), or release it.
+
+        A released grip rests where the hand left it.
+
+        Raises:
+            SimFalconError: an operator model whose path leaves the workspace.
+        """
+        if isinstance(hand, OperatorModel):
+            path = hand.path_in_device
+            outside = np.any((path < self.lo_in_device) | (path > self.hi_in_device), axis=1)
+            if np.any(outside):
+                i = int(np.argmax(outside))
+                raise SimFalconError(
+                    f"path_in_device: waypoint {i} {path[i].tolist()} is outside the workspace "
+                    f"[{self.lo_in_device.tolist()}, {self.hi_in_device.tolist()}] m"
+                )
+        if self._hand is not None:
+            self._rest_m = self._hand.position_in_device
+        self._hand = hand
+
+    @property
+    def hand(self) -> Hand | None:
+        """What holds the grip now, or None."""
+        return self._hand
+
+    def observe_tip(self, tip_in_device: ArrayLike, now_s: float) -> None:
+        """Show the operator the arm's tip, mapped into the device frame, metres.
+
+        The runner calls this whenever it has a new tip; the hand receives the latest
+        one at every internal step until the next (what the person's eyes get; the
+        reaction delay is the operator model's business).
+
+        Raises:
+            SimFalconError: ``tip_in_device`` is not 3 finite numbers.
+        """
+        tip = _floats3(tip_in_device, "tip_in_device")
+        if not all(math.isfinite(c) for c in tip):
+            raise SimFalconError(f"tip_in_device: must be finite, got {tip_in_device!r}")
+        self._tip_in_device = tip
+
+    @property
+    def position_in_device(self) -> FloatArray:
+        """(3,) grip position now, clipped to the workspace, device frame, metres."""
+        x = self._hand.position_in_device if self._hand is not None else self._rest_m
+        return np.asarray(np.clip(x, self.lo_in_device, self.hi_in_device), dtype=np.float64)
+
+    @property
+    def force_n(self) -> FloatArray:
+        """(3,) force being rendered now (after clamping), device frame, newtons."""
+        return np.array(self._force_n, dtype=np.float64)
+
+    @property
+    def sim_time_s(self) -> float | None:
+        """Loop time of the last internal step, seconds (None before the first exchange)."""
+        if self._t0_s is None:
+            return None
+        return self._t0_s + self._steps_done * self.substep_s
+
+    def _condition_force(self, f: tuple[float, float, float]) -> tuple[float, float, float]:
+        if not (math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])):
+            self.nan_force_count += 1
+            return (0.0, 0.0, 0.0)
+        norm = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if norm > self.max_force_n:
+            self.clamped_force_count += 1
+            s = self.max_force_n / norm
+            return (f[0] * s, f[1] * s, f[2] * s)
+        return f
+
+    def _advance_to(self, now_s: float) -> None:
+        assert self._t0_s is not None
+        # Integer step counts on a fixed grid: no drift from summing floats, and the
+        # same trajectory whatever the spacing of the calls.
+        target = math.floor((now_s - self._t0_s) / self.substep_s + 1e-9)
+        n = target - self._steps_done
+        max_steps = math.floor(self.max_gap_s / self.substep_s + 1e-9)
+        if n > max_steps:
+            skipped = n - max_steps
+            self._t0_s += skipped * self.substep_s
+            self.skipped_s += skipped * self.substep_s
+            n = max_steps
+            target = self._steps_done + n
+        hand = self._hand
+        for _ in range(max(n, 0)):
+            if hand is not None:
+                hand.step(self.substep_s, self._force_n, self._tip_in_device)
+                if hand.constrain(self._lo_t, self._hi_t):
+                    self.clip_count += 1
+        self._steps_done = max(target, self._steps_done)
+
+    def _update_rate(self, now_s: float) -> None:
+        if self._last_now_s is None:
+            return
+        dt = now_s - self._last_now_s
+        if dt <= 0.0:
+            return
+        rate = 1.0 / dt
+        old = self.info.rates_hz.get("exchange")
+        # A short moving average so the console shows a steady number.
+        self.info.rates_hz["exchange"] = rate if old is None else old + 0.05 * (rate - old)

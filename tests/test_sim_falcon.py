@@ -1,0 +1,399 @@
+"""Tests of the simulated Falcon and of the model of the operator holding it."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.base import DeviceError, HapticDevice, LinkState
+from drivers.operator_model import OperatorModel, OperatorModelError, OperatorParams
+from drivers.sim_falcon import (
+    FALCON_CENTRE_IN_DEVICE,
+    ScriptedHand,
+    SimFalcon,
+    SimFalconError,
+    lissajous,
+)
+
+CENTRE = np.array(FALCON_CENTRE_IN_DEVICE)
+# A short straight path along +x through the workspace centre, and quick, quiet settings,
+# so each trial is a couple of simulated seconds.
+PATH_X = np.array([[-0.02, 0.0, 0.125], [0.02, 0.0, 0.125]])
+FAST = OperatorParams(cruise_speed_mps=0.04, ramp_time_s=0.5)
+QUIET = OperatorParams(cruise_speed_mps=0.04, ramp_time_s=0.5, tremor_rms_m=0.0, drift_rms_m=0.0)
+
+
+def run_until(
+    op: OperatorModel,
+    force_n: np.ndarray,
+    t_max_s: float,
+    *,
+    see_tip: bool = True,
+    until: str = "done",
+) -> tuple[float, np.ndarray]:
+    """Step at 1 ms, showing the hand as the tip; return (stop time, (T, 3) positions)."""
+    xs = []
+    t = 0.0
+    dt = 1e-3
+    while t < t_max_s:
+        tip = op.position_in_device if see_tip else None
+        xs.append(op.step(dt, force_n, tip))
+        t += dt
+        if (until == "done" and op.done) or (until == "intent" and op.intent_finished):
+            break
+    return t, np.array(xs)
+
+
+# --- the operator model -----------------------------------------------------------
+
+
+def test_nominal_duration_is_the_speed_profile() -> None:
+    op = OperatorModel(PATH_X, FAST, seed=0)
+    # 4 cm at 4 cm/s plus one ramp time (two half-ramps of average speed v/2).
+    assert op.nominal_duration_s == pytest.approx(0.04 / 0.04 + 0.5)
+    # Minimum-jerk-like: starts and ends at rest, smooth, cruise in between.
+    assert op.nominal_speed_mps(0.0) == 0.0
+    assert op.nominal_speed_mps(0.01) < 1e-4
+    assert op.nominal_speed_mps(0.75) == pytest.approx(0.04)
+    assert op.nominal_speed_mps(1.5) == 0.0
+    # A path shorter than the two ramps lowers the peak so the ramps just fit.
+    short = OperatorModel([[0, 0, 0.125], [0.01, 0, 0.125]], FAST, seed=0)
+    assert short.nominal_duration_s == pytest.approx(2 * 0.5)
+
+
+def test_free_hand_follows_path_and_arrives_on_time() -> None:
+    op = OperatorModel(PATH_X, FAST, seed=3)
+    t_done, xs = run_until(op, np.zeros(3), 5.0)
+    assert op.done
+    # The hand lags the intent by the damping time c/k = 50 ms and a few mm of reach.
+    assert op.nominal_duration_s <= t_done < op.nominal_duration_s + 0.4
+    # Off the line by no more than the aim's drift (2 mm RMS) can take it, corrected.
+    lateral = np.hypot(xs[:, 1], xs[:, 2] - 0.125)
+    assert lateral.max() < 2 * FAST.drift_rms_m
+    assert np.linalg.norm(xs[-1] - PATH_X[-1]) <= FAST.done_tolerance_m
+    # Progress is monotone along x, on average (tremor wiggles it by < 1 mm).
+    assert np.all(np.diff(xs[::50, 0]) > -5e-4)
+
+
+def test_follows_a_bent_path() -> None:
+    path = np.array([[-0.03, -0.02, 0.125], [0.0, 0.02, 0.125], [0.03, -0.02, 0.13]])
+    op = OperatorModel(path, FAST, seed=1)
+    _, xs = run_until(op, np.zeros(3), 10.0)
+    assert op.done
+    # Every sample is within a few mm of the polyline (corners are cut a little).
+    seg_a, seg_b = path[:-1], path[1:]
+    d = seg_b - seg_a
+    u = np.einsum("tsj,sj->ts", xs[:, None, :] - seg_a[None], d) / np.sum(d * d, axis=1)
+    near = seg_a[None] + np.clip(u, 0, 1)[..., None] * d[None]
+    dist = np.min(np.linalg.norm(xs[:, None, :] - near, axis=2), axis=1)
+    assert dist.max() < 4e-3
+
+
+def test_opposing_force_slows_progress_monotonically() -> None:
+    arrivals = []
+    progress_at_1s = []
+    for f in (0.0, 0.5, 1.0, 2.0):
+        op = OperatorModel(PATH_X, QUIET, seed=0)
+        force = np.array([-f, 0.0, 0.0])  # against the motion (+x)
+        t = 0.0
+        while not op.intent_finished:
+            op.step(1e-3, force)
+            t += 1e-3
+            if abs(t - 1.0) < 5e-4:
+                progress_at_1s.append(op.progress)
+        arrivals.append(t)
+    assert all(a < b for a, b in itertools.pairwise(arrivals))
+    assert all(a > b for a, b in itertools.pairwise(progress_at_1s))
+    # The law: the progress clock runs at 1 / (1 + k F) once the felt force settled.
+    k = QUIET.resist_gain_per_n
+    for f, t in zip((0.5, 1.0, 2.0), arrivals[1:], strict=True):
+        assert t == pytest.approx(1.5 * (1 + k * f), rel=0.03)
+
+
+def test_force_along_motion_does_not_hurry() -> None:
+    op = OperatorModel(PATH_X, QUIET, seed=0)
+    t, _ = run_until(op, np.array([1.0, 0.0, 0.0]), 5.0, see_tip=False, until="intent")
+    assert t == pytest.approx(op.nominal_duration_s, abs=2e-3)
+
+
+@pytest.mark.parametrize("f_lat_n", [0.5, 1.0, -2.0])
+def test_lateral_force_displaces_hand_by_f_over_k(f_lat_n: float) -> None:
+    # Without a view of the tip the person does not correct: the hand is a spring.
+    params = OperatorParams(
+        cruise_speed_mps=0.04, ramp_time_s=0.5, tremor_rms_m=0.0, drift_rms_m=0.0
+    )
+    op = OperatorModel([[0.0, 0.0, 0.125]], params, seed=0)  # hold a point
+    force = np.array([0.0, f_lat_n, 0.0])
+    _, xs = run_until(op, force, 1.0, see_tip=False, until="never")
+    expected = f_lat_n / params.hand_stiffness_n_per_m
+    assert xs[-200:, 1].mean() == pytest.approx(expected, rel=0.02)
+    assert np.abs(xs[-200:, [0, 2]] - [0.0, 0.125]).max() < 1e-9
+
+
+def test_seen_deviation_is_corrected_after_the_reaction_delay() -> None:
+    op = OperatorModel([[0.0, 0.0, 0.125]], QUIET, seed=0)
+    force = np.array([0.0, 1.0, 0.0])
+    _, xs = run_until(op, force, 4.0, see_tip=True, until="never")
+    f_over_k = 1.0 / QUIET.hand_stiffness_n_per_m
+    # Before the delay has passed the hand yields as a spring, then the aim is moved.
+    assert xs[150, 1] > 0.7 * f_over_k
+    assert abs(xs[-1, 1]) < 0.1 * f_over_k
+
+
+def test_lateral_correction_while_moving_keeps_progress() -> None:
+    force = np.array([0.0, 1.0, 0.0])  # a steady sideways push while travelling along +x
+    blind = OperatorModel(PATH_X, QUIET, seed=0)
+    _, xs_blind = run_until(blind, force, 1.4, see_tip=False, until="never")
+    seeing = OperatorModel(PATH_X, QUIET, seed=0)
+    _, xs_seeing = run_until(seeing, force, 1.4, see_tip=True, until="never")
+    f_over_k = 1.0 / QUIET.hand_stiffness_n_per_m
+    assert xs_blind[-1, 1] == pytest.approx(f_over_k, rel=0.05)
+    # Seeing the tip stray, the person steers back (an integral correction, gain 2/s).
+    assert xs_seeing[-1, 1] < 0.3 * f_over_k
+    # Only sideways: progress along the path is the same (same force, same slowing).
+    assert seeing.progress == pytest.approx(blind.progress, abs=1e-9)
+
+
+def test_reaction_delay_line() -> None:
+    op = OperatorModel([[0.0, 0.0, 0.125]], QUIET, seed=0)
+    far_tip = np.array([0.0, 0.01, 0.125])
+    intents = []
+    for _ in range(400):
+        op.step(1e-3, np.zeros(3), far_tip)
+        intents.append(op.intent_in_device[1])
+    i_first = int(np.argmax(np.abs(np.array(intents)) > 0))
+    # The correction starts once the first sample is reaction_delay_s old.
+    assert i_first == pytest.approx(QUIET.reaction_delay_s / 1e-3, abs=2)
+
+
+def test_tremor_energy_is_in_the_8_to_12_hz_band() -> None:
+    params = OperatorParams(drift_rms_m=0.0, tremor_rms_m=2e-4)
+    op = OperatorModel([[0.0, 0.0, 0.125]], params, seed=7)
+    _, xs = run_until(op, np.zeros(3), 4.5, see_tip=False, until="never")
+    x = xs[500:] - xs[500:].mean(axis=0)  # drop the start-up transient
+    window = np.hanning(x.shape[0])[:, None]
+    power = np.abs(np.fft.rfft(x * window, axis=0)) ** 2
+    freq = np.fft.rfftfreq(x.shape[0], d=1e-3)
+    in_band = (freq >= 7.5) & (freq <= 12.5)
+    assert power[in_band].sum() / power.sum() > 0.95
+    # Sub-millimetre, and close to the configured RMS per axis. Over a few seconds the
+    # beating of nearby frequencies makes a single axis vary; the mean over axes is close.
+    rms = np.sqrt(np.mean(x**2, axis=0))
+    assert np.all((rms > 1e-4) & (rms < 3e-4))
+    assert np.sqrt(np.mean(x**2)) == pytest.approx(2e-4, rel=0.15)
+    assert np.abs(x).max() < 1e-3
+
+
+def test_operator_is_deterministic_per_seed() -> None:
+    def trajectory(seed: int) -> np.ndarray:
+        op = OperatorModel(PATH_X, FAST, seed=seed)
+        return run_until(op, np.array([0.0, 0.3, -0.2]), 0.8, until="never")[1]
+
+    a, b, c = trajectory(11), trajectory(11), trajectory(12)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert np.abs(a - c).max() > 1e-5
+
+
+def test_operator_step_rejects_bad_input_and_keeps_state() -> None:
+    op = OperatorModel(PATH_X, FAST, seed=0)
+    op.step(1e-3, np.zeros(3))
+    before = (op.t_s, op.position_in_device, op.progress)
+    with pytest.raises(OperatorModelError, match="force_n"):
+        op.step(1e-3, np.array([0.0, math.nan, 0.0]))
+    with pytest.raises(OperatorModelError, match="dt_s"):
+        op.step(-1e-3, np.zeros(3))
+    with pytest.raises(OperatorModelError, match="seen_tip_in_device"):
+        op.step(1e-3, np.zeros(3), [0.0, 0.0])
+    assert op.t_s == before[0]
+    assert np.array_equal(op.position_in_device, before[1])
+    assert op.progress == before[2]
+
+
+def test_params_validation_names_the_field() -> None:
+    with pytest.raises(OperatorModelError, match="hand_stiffness_n_per_m"):
+        OperatorParams(hand_stiffness_n_per_m=-1.0)
+    with pytest.raises(OperatorModelError, match="hand_mass_kg"):
+        OperatorParams(hand_mass_kg=1e-4)
+    with pytest.raises(OperatorModelError, match="tremor_band_hz"):
+        OperatorParams(tremor_band_hz=(12.0, 8.0))
+    with pytest.raises(OperatorModelError, match="cruise_speed"):
+        OperatorParams.from_dict({"cruise_speed": 0.02})
+    with pytest.raises(OperatorModelError, match="reaction_delay_s"):
+        OperatorParams.from_dict({"reaction_delay_s": "fast"})
+    with pytest.raises(OperatorModelError, match="path_in_device"):
+        OperatorModel(np.zeros((3, 2)))
+    with pytest.raises(OperatorModelError, match="waypoint 1"):
+        OperatorModel([[0, 0, 0.1], [math.inf, 0, 0.1]])
+    p = OperatorParams(cruise_speed_mps=0.03, tremor_band_hz=(9.0, 11.0))
+    assert OperatorParams.from_dict(p.to_dict()) == p
+
+
+@given(
+    along=st.floats(-8.0, 8.0),
+    lateral=st.floats(0.0, 8.0),
+    extra=st.floats(0.0, 4.0),
+)
+def test_slowing_law_is_bounded_and_monotone(along: float, lateral: float, extra: float) -> None:
+    op = OperatorModel(PATH_X, FAST, seed=0)  # travel along +x at the start
+    rate = op.resist_rate([along, lateral, 0.0])
+    assert 0.0 < rate <= 1.0
+    # More opposing force, or more sideways force, never speeds the person up.
+    assert op.resist_rate([along - extra, lateral, 0.0]) <= rate
+    assert op.resist_rate([along, lateral + extra, 0.0]) <= rate
+    if lateral == 0.0 and along >= 0.0:
+        assert rate == 1.0
+
+
+# --- the simulated Falcon ------------------------------------------------------------
+
+
+def open_falcon(hand: object = None, **kwargs: float) -> SimFalcon:
+    dev = SimFalcon(hand, **kwargs)  # type: ignore[arg-type]
+    dev.open()
+    return dev
+
+
+def link_state(dev: SimFalcon) -> LinkState:
+    return dev.info.state
+
+
+def test_sim_falcon_is_a_haptic_device() -> None:
+    dev = SimFalcon()
+    assert isinstance(dev, HapticDevice)
+    with pytest.raises(DeviceError, match="open"):
+        dev.exchange(np.zeros(3), 0.0)
+    dev.open()
+    assert link_state(dev) is LinkState.CONNECTED
+    reading = dev.exchange(np.zeros(3), 0.0)
+    assert np.array_equal(reading.position_m, CENTRE)  # an unheld grip rests
+    assert reading.homed and reading.t_s == 0.0
+    dev.close()
+    dev.close()
+    assert link_state(dev) is LinkState.DISCONNECTED
+    assert np.array_equal(dev.force_n, np.zeros(3))
+
+
+def test_force_is_clamped_to_the_device_limit() -> None:
+    dev = open_falcon()
+    dev.exchange(np.array([20.0, -20.0, 0.0]), 0.0)
+    f = dev.force_n
+    assert np.linalg.norm(f) == pytest.approx(8.0)
+    assert f[0] == pytest.approx(-f[1])  # direction kept
+    assert dev.clamped_force_count == 1
+    dev.exchange(np.array([1.0, 2.0, 3.0]), 0.001)
+    assert np.array_equal(dev.force_n, [1.0, 2.0, 3.0])
+    with pytest.raises(SimFalconError, match="max_force_n"):
+        SimFalcon(max_force_n=9.5)
+    weak = open_falcon(max_force_n=4.0)
+    weak.exchange(np.full(3, 9.0), 0.0)
+    assert np.allclose(weak.force_n, np.full(3, 4.0 / math.sqrt(3.0)))
+
+
+def test_nan_force_is_zero_and_counted() -> None:
+    op = OperatorModel([[0.0, 0.0, 0.125]], QUIET, seed=0)
+    dev = open_falcon(op)
+    dev.exchange(np.array([math.nan, 1.0, 0.0]), 0.0)
+    assert dev.nan_force_count == 1
+    assert np.array_equal(dev.force_n, np.zeros(3))
+    r = dev.exchange(np.array([0.0, math.inf, 0.0]), 0.5)
+    assert dev.nan_force_count == 2
+    assert np.allclose(r.position_m, CENTRE, atol=1e-12)  # the zero force moved nothing
+
+
+def test_exchange_applies_the_force_that_was_rendered() -> None:
+    op = OperatorModel([[0.0, 0.0, 0.125]], QUIET, seed=0)
+    dev = open_falcon(op)
+    force = np.array([0.0, 0.0, 1.5])
+    t = 0.0
+    dev.exchange(force, t)
+    for _ in range(1500):
+        t += 1e-3
+        r = dev.exchange(force, t)
+    assert r.position_m[2] - 0.125 == pytest.approx(1.5 / QUIET.hand_stiffness_n_per_m, rel=0.02)
+    assert dev.sim_time_s == pytest.approx(1.5)
+
+
+def test_grip_is_clipped_at_the_workspace_limits() -> None:
+    # A hand pushed hard into the +x and -y walls stops there, its motion into them absorbed.
+    op = OperatorModel([[0.04, -0.04, 0.125]], QUIET, seed=0)
+    dev = open_falcon(op)
+    push = np.array([8.0, -8.0, 0.0])  # clamped to 8 N overall: ~2.8 cm of spring each way
+    t = 0.0
+    dev.exchange(push, t)
+    for _ in range(500):
+        t += 1e-3
+        r = dev.exchange(push, t)
+    assert np.allclose(r.position_m, [0.05, -0.05, 0.125])
+    assert dev.clip_count > 0
+    assert op.velocity_in_device[0] <= 0.0 <= op.velocity_in_device[1]
+    # A script that leaves the box is held at the box.
+    far = ScriptedHand(lambda t: CENTRE + np.array([0.2 * t, -0.2 * t, 0.0]))
+    dev = open_falcon(far)
+    dev.exchange(np.zeros(3), 0.0)
+    r = dev.exchange(np.zeros(3), 1.0)
+    assert np.allclose(r.position_m, CENTRE + np.array([0.05, -0.05, 0.0]))
+    with pytest.raises(SimFalconError, match="waypoint 1"):
+        SimFalcon(OperatorModel([[0, 0, 0.125], [0.2, 0, 0.125]]))
+
+
+def test_lissajous_demo_stays_in_the_workspace() -> None:
+    dev = open_falcon(ScriptedHand(lissajous()))
+    xs = np.array([dev.exchange(np.zeros(3), 0.04 * i).position_m for i in range(0, 400)])
+    assert np.all(np.abs(xs - CENTRE) <= 0.05)
+    assert np.ptp(xs, axis=0).min() > 0.02  # it does move, on every axis
+    assert dev.clip_count == 0
+
+
+def test_sim_falcon_runs_are_deterministic_and_spacing_independent() -> None:
+    def run(seed: int, period_s: float) -> np.ndarray:
+        op = OperatorModel(PATH_X, FAST, seed=seed)
+        dev = open_falcon(op)
+        out = []
+        for i in range(round(1.0 / period_s) + 1):
+            r = dev.exchange(np.zeros(3), i * period_s)
+            dev.observe_tip(r.position_m, i * period_s)
+            out.append(r.position_m)
+        return np.array(out)
+
+    a, b, c = run(5, 1e-3), run(5, 1e-3), run(6, 1e-3)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    # With no force the grid of internal steps makes call spacing irrelevant, except
+    # for when the tip is shown: a 4 ms view differs by tremor-scale amounts at most.
+    d = run(5, 4e-3)
+    assert np.abs(a[::4] - d).max() < 5e-4
+
+
+def test_exchange_validation_leaves_state_unchanged() -> None:
+    dev = open_falcon(OperatorModel(PATH_X, FAST, seed=0))
+    dev.exchange(np.zeros(3), 1.0)
+    dev.exchange(np.zeros(3), 1.1)
+    pos = dev.position_in_device
+    with pytest.raises(SimFalconError, match="now_s"):
+        dev.exchange(np.zeros(3), 1.05)
+    with pytest.raises(SimFalconError, match="force_n"):
+        dev.exchange(np.zeros(2), 1.2)
+    with pytest.raises(SimFalconError, match="tip_in_device"):
+        dev.observe_tip([0.0, math.nan, 0.1], 1.2)
+    with pytest.raises(SimFalconError, match="mask"):
+        dev.set_leds(0x10)
+    assert np.array_equal(dev.position_in_device, pos)
+    assert dev.sim_time_s == pytest.approx(1.1)
+
+
+def test_a_long_pause_is_skipped_not_simulated() -> None:
+    dev = open_falcon(OperatorModel(PATH_X, FAST, seed=0), max_gap_s=0.2)
+    dev.exchange(np.zeros(3), 0.0)
+    dev.exchange(np.zeros(3), 100.0)
+    assert dev.skipped_s == pytest.approx(99.8)
+    hand = dev.hand
+    assert isinstance(hand, OperatorModel)
+    assert hand.t_s == pytest.approx(0.2)
+    dev.exchange(np.zeros(3), 100.001)  # and the time base moved on: one more step
+    assert hand.t_s == pytest.approx(0.201)
