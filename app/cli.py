@@ -13,7 +13,13 @@ import sys
 from collections.abc import Sequence
 
 # (command, module, one-line help). Add a line here for a new command.
-COMMANDS: tuple[tuple[str, str, str], ...] = ()
+COMMANDS: tuple[tuple[str, str, str], ...] = (
+    (
+        "sim-brick",
+        "app.sim_brick_cli",
+        "serve a simulated LEGO NXT brick over TCP (nxt-python socket)",
+    ),
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
