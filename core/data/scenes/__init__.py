@@ -1,0 +1,1 @@
+"""Built-in scene files (JSON), loaded with ``core.geometry.Scene.builtin(name)``."""
