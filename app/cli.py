@@ -14,6 +14,8 @@ from collections.abc import Sequence
 
 # (command, module, one-line help). Add a line here for a new command.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("rules", "app.rules_cli", "export or import a fuzzy rule base (JSON or MATLAB .fis)"),
+    ("bench", "app.bench", "measure the fuzzy engine, the control step and the 1 kHz loop"),
     (
         "sim-brick",
         "app.sim_brick_cli",
