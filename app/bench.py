@@ -142,8 +142,24 @@ def bench_fuzzy(opts: BenchOptions) -> dict[str, Any]:
     }
 
 
-#: Named sections, run in this order. Others add ``step``, ``loop``.
-SECTIONS: dict[str, Callable[[BenchOptions], dict[str, Any]]] = {"fuzzy": bench_fuzzy}
+def _step(opts: BenchOptions) -> dict[str, Any]:
+    from app.bench_loop import section_step
+
+    return section_step(opts)
+
+
+def _loop(opts: BenchOptions) -> dict[str, Any]:
+    from app.bench_loop import section_loop
+
+    return section_loop(opts)
+
+
+#: Named sections, run in this order.
+SECTIONS: dict[str, Callable[[BenchOptions], dict[str, Any]]] = {
+    "fuzzy": bench_fuzzy,
+    "step": _step,
+    "loop": _loop,
+}
 
 
 def configure(parser: argparse.ArgumentParser) -> None:

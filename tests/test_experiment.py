@@ -1,0 +1,74 @@
+"""A short corridor experiment: JSON fields, determinism, metrics on hand-made paths."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app import experiment
+from app.assemble import Settings, assemble
+from app.experiment import Centreline, crossing_time, run_trial, summarise
+
+
+@pytest.fixture(scope="module")
+def asm():  # type: ignore[no-untyped-def]
+    return assemble(Settings())
+
+
+def test_centreline_projection_and_crossing_time() -> None:
+    line = Centreline.of(np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 1.0, 0]]))
+    s, d = line.project(np.array([[0.5, 0.2, 0], [1.2, 0.5, 0], [-0.1, 0, 0]]))
+    np.testing.assert_allclose(s, [0.5, 1.5, -0.1])
+    np.testing.assert_allclose(d, [0.2, 0.2, 0.0])
+    t = np.array([0.0, 1.0, 2.0])
+    assert crossing_time(t, np.array([0.0, 0.4, 0.8]), 0.6) == pytest.approx(1.5)
+    assert math.isnan(crossing_time(t, np.array([0.0, 0.4, 0.8]), 0.9))
+
+
+def test_two_trial_experiment_json_has_every_field(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    experiment.configure(parser)
+    out = tmp_path / "e.json"
+    args = parser.parse_args(
+        ["--trials", "1", "--seed", "3", "--json", str(out), "--jobs", "1", "--no-progress"]
+    )
+    assert experiment.run(args) == 0
+    doc = json.loads(out.read_text())
+    for method in ("dynamic", "static"):
+        m = doc["methods"][method]
+        assert m["trials"] == 1
+        for kind in ("time_s", "accuracy_cm"):
+            for key in ("A-B", "B-D", "D-E", "total"):
+                assert set(m[kind][key]) == {"mean", "sd"}
+        assert m["succeeded"] == 1, m["failures"]
+        if m["succeeded"]:
+            t = m["time_s"]
+            total = t["A-B"]["mean"] + t["B-D"]["mean"] + t["D-E"]["mean"]
+            assert t["total"]["mean"] == pytest.approx(total, abs=1e-3)
+            assert 1.0 < t["total"]["mean"] < 40.0
+
+
+def test_trials_are_deterministic_for_a_seed(asm) -> None:  # type: ignore[no-untyped-def]
+    # Two seconds into the corridor is enough to compare trajectories bit for bit.
+    a = run_trial(asm, "dynamic", 7, 2.0)
+    b = run_trial(asm, "dynamic", 7, 2.0)
+    c = run_trial(asm, "dynamic", 8, 2.0)
+    assert a.accuracy_cm["A-B"] == b.accuracy_cm["A-B"]
+    np.testing.assert_array_equal(a.trace["tip_in_base"], b.trace["tip_in_base"])
+    assert not np.array_equal(a.trace["tip_in_base"], c.trace["tip_in_base"])
+    # The operator stays inside the corridor: well under the half-opening from the line.
+    assert a.accuracy_cm["A-B"] < 2.5
+
+
+def test_failed_trial_is_counted(asm) -> None:  # type: ignore[no-untyped-def]
+    tr = run_trial(asm, "static", 0, 1.0)  # far too short to reach E
+    assert not tr.ok and "did not pass E" in tr.failure
+    doc = summarise([tr], 1)
+    m = doc["methods"]["static"]
+    assert m["failed"] == 1 and m["succeeded"] == 0
+    assert m["time_s"]["total"] == {"mean": None, "sd": None}
