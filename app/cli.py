@@ -16,11 +16,8 @@ from collections.abc import Sequence
 COMMANDS: tuple[tuple[str, str, str], ...] = (
     ("rules", "app.rules_cli", "export or import a fuzzy rule base (JSON or MATLAB .fis)"),
     ("bench", "app.bench", "measure the fuzzy engine, the control step and the 1 kHz loop"),
-    (
-        "sim-brick",
-        "app.sim_brick_cli",
-        "serve a simulated LEGO NXT brick over TCP (nxt-python socket)",
-    ),
+    ("experiment", "app.experiment", "run the corridor task headless: Tables II and III"),
+    ("sim-brick", "app.sim_brick_cli", "serve a simulated NXT brick over TCP (nxt-python socket)"),
 )
 
 
