@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 # (command, module, one-line help). Add a line here for a new command.
 COMMANDS: tuple[tuple[str, str, str], ...] = (
+    ("serve", "app.serve", "start the operator console (simulated devices by default)"),
     ("rules", "app.rules_cli", "export or import a fuzzy rule base (JSON or MATLAB .fis)"),
     ("bench", "app.bench", "measure the fuzzy engine, the control step and the 1 kHz loop"),
     ("experiment", "app.experiment", "run the corridor task headless: Tables II and III"),
