@@ -25,9 +25,10 @@ RUN python -m pip install . && rm -rf /opt/fuzzyforce/build
 USER fuzzyforce
 WORKDIR /home/fuzzyforce
 
-# 8000: the console (FastAPI, which also proxies the viser view); 8080: viser itself.
-EXPOSE 8000 8080
+# 8000: the console. FastAPI also proxies the viser view under /viser/, so this
+# one port is all a browser needs; viser itself listens on 8080 inside.
+EXPOSE 8000
 
-# Bound to 0.0.0.0 the console requires a token; it is printed at start
-# (`token: ...`) or can be fixed with FUZZYFORCE_TOKEN.
+# The console has no authentication yet: publish the port on the host's
+# loopback only (compose.yaml does).
 CMD ["fuzzyforce", "serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080"]

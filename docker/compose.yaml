@@ -7,13 +7,11 @@ services:
     image: fuzzyforce:latest
     ports:
       - "127.0.0.1:8000:8000"
-      - "127.0.0.1:8080:8080"
-    environment:
-      # Leave empty to have a token generated and printed at start.
-      FUZZYFORCE_TOKEN: "${FUZZYFORCE_TOKEN:-}"
+    # Published on the host's loopback only: the console has no authentication
+    # yet, so do not publish it on other interfaces.
     restart: unless-stopped
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/info', timeout=2)"]
       interval: 10s
       timeout: 3s
       retries: 3
