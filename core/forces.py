@@ -26,9 +26,20 @@ def axis_distances(
 ) -> FloatArray:
     """Per-axis distance from each component to the nearest obstacle field (fuzzy input).
 
-    ``d_i = min_k max(0, |s_i| - tau_k)`` where ``s`` is the separation of the
-    nearest points and ``tau_k`` the obstacle's threshold half-width (eq. 2).
-    Components with no obstacle in reach get ``d_max_m``.
+    The paper defines the axis component of the distance vector as "the distance
+    from the manipulator to the closest obstacle in that axis". This takes it
+    as the distance the component would travel *along axis i* to reach an
+    obstacle's field: with the gap to the field ``g = max(0, dist - tau_k)``
+    and the unit normal ``n`` from the obstacle to the component, moving along
+    axis i closes the gap at the rate ``|n_i|``, so
+
+        ``d_i = min_k g_k / |n_{k,i}|``, capped at ``d_max_m``.
+
+    When the separation lies along one axis, that axis gets ``g`` and the others
+    "nothing near", and the value is continuous as ``n_i`` turns towards zero.
+    (The component-wise ``max(0, |s_i| - tau)`` reads zero in every axis the
+    separation does not involve, so a wall beside the arm would pin the spread
+    ahead of it to "very low"; see docs/MODEL.md section 9.)
 
     Args:
         prox: nearby pairs from :meth:`core.geometry.CollisionWorld.query`.
@@ -42,9 +53,12 @@ def axis_distances(
     out = np.full((n_components, 3), d_max_m, dtype=np.float64)
     if len(prox) == 0:
         return out
-    gap = np.abs(prox.separation) - tau_obstacle_m[prox.obstacle][:, None]
-    np.maximum(gap, 0.0, out=gap)
-    np.minimum.at(out, prox.component, gap)
+    gap = np.maximum(prox.signed_distance_m - tau_obstacle_m[prox.obstacle], 0.0)
+    rate = np.abs(prox.normal)
+    # gap / rate without dividing by zero: a zero rate means "never along this axis".
+    along = np.full(rate.shape, d_max_m, dtype=np.float64)
+    np.divide(gap[:, None], rate, out=along, where=rate * d_max_m > gap[:, None])
+    np.minimum.at(out, prox.component, along)
     return out
 
 

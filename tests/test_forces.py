@@ -114,32 +114,55 @@ def test_forces_from_two_walls_balance_on_the_centre_line() -> None:
     assert np.allclose(f, 0.0, atol=1e-15)
 
 
+def _prox_from(sep: np.ndarray, dist: np.ndarray, comp: list[int], obst: list[int]) -> Proximity:
+    n = sep / np.linalg.norm(sep, axis=1, keepdims=True)
+    return Proximity(
+        component=np.array(comp),
+        obstacle=np.array(obst),
+        p_component=sep.copy(),
+        p_obstacle=np.zeros_like(sep),
+        signed_distance_m=dist,
+        separation=sep,
+        normal=n,
+    )
+
+
 def test_axis_distances_by_hand() -> None:
-    prox = Proximity(
-        component=np.array([0, 0, 2]),
-        obstacle=np.array([0, 1, 1]),
-        p_component=np.zeros((3, 3)),
-        p_obstacle=np.zeros((3, 3)),
-        signed_distance_m=np.array([0.05, 0.04, 0.2]),
-        separation=np.array([[0.05, 0.0, 0.01], [0.0, 0.04, -0.03], [0.1, 0.1, 0.1]]),
-        normal=np.zeros((3, 3)),
-    )
     tau = np.array([0.01, 0.02])
-    d = axis_distances(prox, tau, n_components=3, d_max_m=0.1)
-    # Component 0: x min(0.04, 0) ... each axis its own minimum over obstacles.
-    assert np.allclose(d[0], [0.0, 0.0, 0.0])
-    assert np.allclose(d[1], [0.1, 0.1, 0.1])  # nothing near
-    assert np.allclose(d[2], [0.08, 0.08, 0.08])
-    prox1 = Proximity(
-        component=np.array([0]),
-        obstacle=np.array([0]),
-        p_component=np.zeros((1, 3)),
-        p_obstacle=np.zeros((1, 3)),
-        signed_distance_m=np.array([0.05]),
-        separation=np.array([[0.05, -0.03, 0.011]]),
-        normal=np.zeros((1, 3)),
+    # A wall 5 cm below the component (obstacle 0, tau 1 cm): 4 cm to its field in z,
+    # nothing near in x and y, however close the wall is.
+    prox = _prox_from(np.array([[0.0, 0.0, 0.05]]), np.array([0.05]), [0], [0])
+    assert np.allclose(axis_distances(prox, tau, 1, 0.1)[0], [0.1, 0.1, 0.04])
+    # A diagonal separation at 45 degrees in x-y: the gap 0.02 is closed along x or y
+    # at rate 1/sqrt(2), so 0.02 * sqrt(2) in both; nothing in z.
+    sep = np.array([[0.03, 0.03, 0.0]]) / np.sqrt(2.0)
+    prox = _prox_from(sep, np.array([0.03]), [0], [0])
+    assert np.allclose(
+        axis_distances(prox, tau, 1, 0.1)[0], [0.02 * np.sqrt(2), 0.02 * np.sqrt(2), 0.1]
     )
-    assert np.allclose(axis_distances(prox1, tau, 1, 0.1)[0], [0.04, 0.02, 0.001])
+    # The minimum over obstacles, per component; component 1 has nothing near.
+    sep = np.array([[0.0, 0.0, 0.05], [0.0, -0.03, 0.0], [0.5, 0.0, 0.0]])
+    prox = _prox_from(sep, np.array([0.05, 0.03, 0.5]), [0, 0, 2], [0, 1, 1])
+    d = axis_distances(prox, tau, 3, 0.1)
+    assert np.allclose(d[0], [0.1, 0.01, 0.04])
+    assert np.allclose(d[1], [0.1, 0.1, 0.1])
+    assert np.allclose(d[2], [0.1, 0.1, 0.1])  # beyond d_max is capped
+    # Inside the field (or touching): zero along every axis the normal involves.
+    prox = _prox_from(np.array([[0.005, 0.0, 0.005]]), np.array([0.007]), [0], [0])
+    assert np.allclose(axis_distances(prox, tau, 1, 0.1)[0], [0.0, 0.1, 0.0])
+
+
+@given(st.floats(0.0, np.pi / 2), st.floats(0.0, 0.2))
+def test_axis_distance_is_continuous_as_the_normal_turns(angle: float, gap: float) -> None:
+    tau = np.array([0.01])
+    sep = np.array([[np.cos(angle), np.sin(angle), 0.0]]) * (gap + 0.01)
+    prox = _prox_from(sep, np.array([gap + 0.01]), [0], [0])
+    d = axis_distances(prox, tau, 1, 0.1)[0]
+    assert np.all((d >= 0.0) & (d <= 0.1))
+    # Never nearer than the true gap, and equal to it along the separation's own axis.
+    assert np.all(d >= min(gap, 0.1) - 1e-12)
+    expected_x = min(gap / np.cos(angle), 0.1) if np.cos(angle) > 0 else 0.1
+    assert np.isclose(d[0], expected_x, rtol=1e-9, atol=1e-12)
 
 
 def test_threshold_used_for_distance_is_eq2() -> None:
