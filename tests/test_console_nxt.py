@@ -1,0 +1,123 @@
+"""End to end as a user would run it: `fuzzyforce sim-brick` and `fuzzyforce serve --nxt socket:`.
+
+Two real processes started from the command line: the simulated brick speaks the
+NXT protocol over TCP, the console's loop drives it through the unmodified
+nxt-python client, and the arm's measured joint angles (tachos read back over
+the socket) follow the console's demo hand.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+pytestmark = [pytest.mark.server, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _start(*args: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", *args],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)
+    out = ""
+    if proc.stdout is not None:
+        out = proc.stdout.read().decode(errors="replace")
+        proc.stdout.close()
+    return out
+
+
+@pytest.fixture
+def brick_port() -> Iterator[int]:
+    port = _free_port()
+    proc = _start("sim-brick", "--host", "127.0.0.1", "--port", str(port))
+    deadline = time.monotonic() + 30.0
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.5) as s:
+                s.sendall(b"\x99")  # the socket backend's "close" byte
+            break
+        except OSError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("sim-brick did not start:\n" + _stop(proc)) from None
+            time.sleep(0.1)
+    yield port
+    _stop(proc)
+
+
+def _state(base: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            r = httpx.get(base + "/api/state", timeout=2.0)
+            if r.status_code == 200:
+                data: dict[str, Any] = r.json()
+                return data
+        except httpx.HTTPError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError("console did not answer")
+        time.sleep(0.2)
+
+
+def test_console_drives_the_simulated_brick_through_nxt_python(brick_port: int) -> None:
+    port = _free_port()
+    serve = _start(
+        "serve",
+        "--port",
+        str(port),
+        "--viser-port",
+        str(_free_port()),
+        "--no-viser",
+        "--nxt",
+        f"socket:127.0.0.1:{brick_port}",
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        first = _state(base)
+        arm = next(d for d in first["devices"] if d["kind"] == "arm")
+        assert arm["state"] == "connected", arm
+        assert first["status"] == "running"
+        # The demo hand keeps moving, so the arm's measured angles (read back over
+        # the socket from the brick's tachos) change over a few seconds.
+        q0 = first["q_measured"]
+        time.sleep(3.0)
+        later = _state(base)
+        moved = max(abs(a - b) for a, b in zip(later["q_measured"], q0, strict=True))
+        assert moved > 0.01, (q0, later["q_measured"])
+        assert later["loop"]["rate_hz"] > 100.0
+    finally:
+        out = _stop(serve)
+    assert serve.returncode == 0, out
+    assert out.count("http://") == 1, out  # one URL printed
