@@ -277,12 +277,18 @@ def segment_rotation(axis: ArrayLike) -> FloatArray:
     The rotation about the axis is arbitrary (capsules are symmetric); a zero
     axis gives the identity.
     """
-    # Scalar maths: this runs per component per tick, where numpy's per-call
-    # overhead on 3-vectors (cross, norm) costs more than the arithmetic.
     ux, uy, uz = (float(v) for v in np.asarray(axis, dtype=np.float64).reshape(3))
+    xx, xy, xz, yx, yy, yz, ux, uy, uz = _segment_frame(ux, uy, uz)
+    return np.array([[xx, yx, ux], [xy, yy, uy], [xz, yz, uz]], dtype=np.float64)
+
+
+def _segment_frame(ux: float, uy: float, uz: float) -> tuple[float, ...]:
+    """The columns x, y, z (9 floats) of :func:`segment_rotation` for the axis (ux, uy, uz)."""
+    # Scalar maths: this runs per component per query, where numpy's per-call
+    # overhead on 3-vectors (cross, norm) costs more than the arithmetic.
     n = math.sqrt(ux * ux + uy * uy + uz * uz)
     if n < 1e-12:
-        return np.eye(3)
+        return (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     ux, uy, uz = ux / n, uy / n, uz / n
     # x: the base axis least aligned with u, made orthogonal to it (well conditioned).
     if abs(ux) < 0.9:
@@ -292,7 +298,37 @@ def segment_rotation(axis: ArrayLike) -> FloatArray:
     m = math.sqrt(xx * xx + xy * xy + xz * xz)
     xx, xy, xz = xx / m, xy / m, xz / m
     yx, yy, yz = uy * xz - uz * xy, uz * xx - ux * xz, ux * xy - uy * xx
-    return np.array([[xx, yx, ux], [xy, yy, uy], [xz, yz, uz]], dtype=np.float64)
+    return (xx, xy, xz, yx, yy, yz, ux, uy, uz)
+
+
+def segment_quat_wxyz(ux: float, uy: float, uz: float) -> tuple[float, float, float, float]:
+    """:func:`segment_rotation` of the axis (ux, uy, uz) as a unit quaternion (w, x, y, z).
+
+    The same rotation (same twist about the axis), so FCL sees the very capsule the
+    matrix would pose; a quaternion because python-fcl sets one ~10x faster than a
+    matrix or a new ``fcl.Transform``.
+    """
+    xx, xy, xz, yx, yy, yz, zx, zy, zz = _segment_frame(ux, uy, uz)
+    # Shepperd's method on R = [[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]] (columns x, y, z).
+    tr = xx + yy + zz
+    if tr >= xx and tr >= yy and tr >= zz:
+        w = 0.5 * math.sqrt(1.0 + tr)
+        f = 0.25 / w
+        q = (w, (yz - zy) * f, (zx - xz) * f, (xy - yx) * f)
+    elif xx >= yy and xx >= zz:
+        x = 0.5 * math.sqrt(max(0.0, 1.0 + xx - yy - zz))
+        f = 0.25 / x
+        q = ((yz - zy) * f, x, (yx + xy) * f, (zx + xz) * f)
+    elif yy >= zz:
+        y = 0.5 * math.sqrt(max(0.0, 1.0 + yy - xx - zz))
+        f = 0.25 / y
+        q = ((zx - xz) * f, (yx + xy) * f, y, (zy + yz) * f)
+    else:
+        z = 0.5 * math.sqrt(max(0.0, 1.0 + zz - xx - yy))
+        f = 0.25 / z
+        q = ((xy - yx) * f, (zx + xz) * f, (zy + yz) * f, z)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
 # --------------------------------------------------------------------------- obstacles
@@ -651,9 +687,19 @@ class CollisionWorld:
         if self._objects:
             self._manager.registerObjects(self._objects)
         self._manager.setup()
+        self._centres = np.array([o.position_m for o in scene.obstacles]).reshape(-1, 3)
         # Component capsules, rebuilt only when a radius or length changes.
         self._components: list[tuple[float, float, Any, Any]] = []
+        # One broad-phase query volume per component, resized and moved in place
+        # (building fcl objects and transforms costs more than the tree query itself).
+        self._query_volumes: list[tuple[Any, Any]] = []
         self._candidates: list[Any] = []
+        # Requests are only read by fcl.distance, so two shared ones serve every call;
+        # results are not (see _narrow_phase).
+        self._request = fcl.DistanceRequest(enable_nearest_points=True)
+        self._request_signed = fcl.DistanceRequest(
+            enable_nearest_points=True, enable_signed_distance=True
+        )
 
     def _component(self, c: int, radius_m: float, length_m: float) -> tuple[Any, Any]:
         while len(self._components) <= c:
@@ -665,9 +711,20 @@ class CollisionWorld:
             self._components[c] = (radius_m, length_m, geom, obj)
         return geom, obj
 
+    def _query_volume(self, c: int, half_extents_m: FloatArray, centre: FloatArray) -> Any:
+        """Component ``c``'s broad-phase volume, an ellipsoid with these radii at ``centre``."""
+        while len(self._query_volumes) <= c:
+            geom = fcl.Ellipsoid(1.0, 1.0, 1.0)
+            self._query_volumes.append((geom, fcl.CollisionObject(geom, fcl.Transform())))
+        geom, obj = self._query_volumes[c]
+        geom.radii = half_extents_m
+        geom.computeLocalAABB()
+        obj.setTranslation(centre)  # also recomputes the world AABB from the new radii
+        return obj
+
     def _record_candidate(self, o1: Any, o2: Any, _data: Any) -> bool:
         # The broad phase only records: the narrow phase runs afterwards with the
-        # component's capsule, not with the inflated query box.
+        # component's capsule, not with the inflated query volume.
         query_type = fcl.NODE_TYPE.GEOM_ELLIPSOID
         self._candidates.append(o2 if o1.getNodeType() == query_type else o1)
         return False
@@ -686,28 +743,14 @@ class CollisionWorld:
         # and convex meshes give identical results either way). Only when the
         # shapes touch or overlap (FCL returns -1 or a negative value) is the signed
         # query needed for the penetration depth and the deepest points.
-        # A fresh request and result each time: fcl.distance keeps a result's old
-        # minimum, so a reused result would report a stale pair.
+        # A fresh result each time: fcl.distance keeps a result's old minimum, so a
+        # reused result would report a stale pair. (The request is only read.)
         result = fcl.DistanceResult()
-        d = float(
-            fcl.distance(
-                obj_c,
-                cand,
-                fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=False),
-                result,
-            )
-        )
+        d = float(fcl.distance(obj_c, cand, self._request, result))
         self.narrow_phase_calls += 1
         if d <= CONTACT_EPS_M:
             result = fcl.DistanceResult()
-            d = float(
-                fcl.distance(
-                    obj_c,
-                    cand,
-                    fcl.DistanceRequest(enable_nearest_points=True, enable_signed_distance=True),
-                    result,
-                )
-            )
+            d = float(fcl.distance(obj_c, cand, self._request_signed, result))
             self.narrow_phase_calls += 1
         # Which side is the obstacle: python-fcl reports the geometries back; a
         # geometry identity is the only handle the broad-phase copies keep.
@@ -745,44 +788,54 @@ class CollisionWorld:
         if radii.shape != (n_c,):
             raise ValueError(f"radii_m: must have shape ({n_c},), got {radii.shape}")
         reach = np.broadcast_to(np.asarray(reach_m, dtype=np.float64), (n_c,))
-        if not (np.all(np.isfinite(seg)) and np.all(np.isfinite(radii))):
+        # One reduction per check: this runs every few ticks, and numpy's per-call
+        # overhead on (3, 2, 3) arrays is most of the cost of a validation.
+        if not math.isfinite(float(seg.sum()) + float(radii.sum())):
             raise ValueError("segments_in_base, radii_m: must be finite")
-        if np.any(radii < 0) or not np.all(np.isfinite(reach)) or np.any(reach < 0):
+        r_min = float(radii.min()) if n_c else 0.0
+        if r_min < 0 or not math.isfinite(float(reach.sum())) or (n_c and reach.min() < 0):
             raise ValueError("radii_m, reach_m: must be finite and >= 0")
-
+        self.last_candidates = 0
+        if not self._objects or n_c == 0:
+            return Proximity.empty()
+        axes = seg[:, 1] - seg[:, 0]
+        mids = 0.5 * (seg[:, 0] + seg[:, 1])
+        # Broad phase: an axis-aligned query volume around each capsule grown by its
+        # reach; an ellipsoid's AABB with identity rotation is exactly its radii, and
+        # no obstacle is an ellipsoid, so the callback can tell the query apart.
+        halves = np.maximum(0.5 * np.abs(axes) + (radii + reach)[:, None], 1e-9)
+        axes_l = axes.tolist()
+        radii_l = radii.tolist()
+        reach_l = reach.tolist()
         comp: list[int] = []
         obst: list[int] = []
         p_c: list[FloatArray] = []
         p_k: list[FloatArray] = []
         dist: list[float] = []
-        self.last_candidates = 0
-        axes = seg[:, 1] - seg[:, 0]
-        mids = 0.5 * (seg[:, 0] + seg[:, 1])
-        lengths = np.sqrt(np.einsum("ij,ij->i", axes, axes))
-        # Broad phase: an axis-aligned query volume around each capsule grown by its
-        # reach; an ellipsoid's AABB with identity rotation is exactly its radii, and
-        # no obstacle is an ellipsoid, so the callback can tell the query apart.
-        halves = np.maximum(0.5 * np.abs(axes) + (radii + reach)[:, None], 1e-9)
-        if not self._objects:
-            return Proximity.empty()
+        collide = self._manager.collide
+        record = self._record_candidate
         for c in range(n_c):
-            query_geom = fcl.Ellipsoid(*halves[c])
-            query_obj = fcl.CollisionObject(query_geom, fcl.Transform(mids[c]))
             self._candidates = []
-            self._manager.collide(query_obj, None, self._record_candidate)
-            self.last_candidates += len(self._candidates)
-            if not self._candidates:
+            collide(self._query_volume(c, halves[c], mids[c]), None, record)
+            candidates = self._candidates
+            self._candidates = []
+            self.last_candidates += len(candidates)
+            if not candidates:
                 continue
             # Posed only when needed: far components cost one broad-phase call.
-            geom_c, obj_c = self._component(c, float(radii[c]), float(lengths[c]))
-            obj_c.setTransform(fcl.Transform(segment_rotation(axes[c]), mids[c]))
+            ux, uy, uz = axes_l[c]
+            length = math.sqrt(ux * ux + uy * uy + uz * uz)
+            geom_c, obj_c = self._component(c, radii_l[c], length)
+            obj_c.setQuatRotation(segment_quat_wxyz(ux, uy, uz))
+            obj_c.setTranslation(mids[c])
             found: list[tuple[int, FloatArray, FloatArray, float]] = []
-            for cand in self._candidates:
+            reach_c = reach_l[c]
+            for cand in candidates:
                 hit = self._narrow_phase(obj_c, geom_c, cand)
-                if hit[3] < reach[c]:
+                if hit[3] < reach_c:
                     found.append(hit)
-            self._candidates = []
-            found.sort(key=lambda f: f[0])
+            if len(found) > 1:
+                found.sort(key=lambda f: f[0])
             for k, pc, pk, d in found:
                 comp.append(c)
                 obst.append(k)
@@ -798,13 +851,12 @@ class CollisionWorld:
         d_arr = np.array(dist, dtype=np.float64)
         sep = pc_arr - pk_arr
         sep_norm = np.sqrt(np.einsum("ij,ij->i", sep, sep))
-        regular = (sep_norm > CONTACT_EPS_M) & (np.abs(d_arr) > CONTACT_EPS_M)
-        normal = np.empty_like(sep)
-        # Separated: s/|s|; penetrating: -s/|s| (see contact_normal); vectorised
-        # for the common case, the rare touching pairs go through contact_normal.
-        sign = np.where(d_arr > 0, 1.0, -1.0)
-        normal[regular] = sep[regular] * (sign[regular] / sep_norm[regular])[:, None]
-        for i in np.flatnonzero(~regular):
+        # Separated: s/|s|; penetrating: -s/|s| (see contact_normal); vectorised for
+        # the common case, the rare touching pairs go through contact_normal.
+        scale = np.where(d_arr > 0, 1.0, -1.0) / np.maximum(sep_norm, CONTACT_EPS_M)
+        normal = sep * scale[:, None]
+        irregular = np.flatnonzero((sep_norm <= CONTACT_EPS_M) | (np.abs(d_arr) <= CONTACT_EPS_M))
+        for i in irregular.tolist():
             c = int(comp_arr[i])
             normal[i] = contact_normal(
                 pc_arr[i],
@@ -812,7 +864,7 @@ class CollisionWorld:
                 float(d_arr[i]),
                 seg[c, 0],
                 seg[c, 1],
-                self.scene.obstacles[int(obst_arr[i])].position_m,
+                self._centres[int(obst_arr[i])],
             )
         return Proximity(
             component=comp_arr,

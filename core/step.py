@@ -13,8 +13,11 @@ Shapes: C components (3 for the NXT arm), K obstacles.
 
 from __future__ import annotations
 
+import importlib
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +30,7 @@ from core.kinematics import ArmGeometry, ArmPose, IKResult, forward, inverse
 from core.mapping import DeviceMapping
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 class SpreadSource(Protocol):
@@ -302,6 +306,221 @@ def follow(cache: ProximityCache, segments_in_base: FloatArray, reach_m: float) 
     )
 
 
+# ------------------------------------------------------------------ hot-path kernels
+#
+# The step's numerics on a few (P, 3) arrays are cheap; numpy's per-call overhead on
+# such small arrays is not (each ufunc ~1-5 us, dozens per step). These loops do the
+# same arithmetic as core.forces and follow() (same formulas, same order of
+# operations) in three compiled calls per step. They are compiled with numba once
+# per process, when the first Controller is built (never inside the loop); without
+# numba the step runs the numpy reference functions instead.
+# tests/test_perf_equivalence.py checks the two paths agree.
+
+
+def _follow_py(
+    seg: FloatArray,
+    old: FloatArray,
+    witness_t: FloatArray,
+    comp: IntArray,
+    obst: IntArray,
+    p_c: FloatArray,
+    p_k: FloatArray,
+    dist: FloatArray,
+    sep: FloatArray,
+    normal: FloatArray,
+    reach_m: float,
+) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`follow`'s arithmetic: the kept pairs' arrays (P', ...) as new arrays."""
+    n = comp.shape[0]
+    keep = np.empty(n, dtype=np.int64)
+    delta = np.empty((n, 3), dtype=np.float64)
+    d_new = np.empty(n, dtype=np.float64)
+    m = 0
+    for i in range(n):
+        c = comp[i]
+        t = witness_t[i]
+        s = 1.0 - t
+        acc = 0.0
+        for j in range(3):
+            dj = s * (seg[c, 0, j] - old[c, 0, j]) + t * (seg[c, 1, j] - old[c, 1, j])
+            delta[i, j] = dj
+            acc += normal[i, j] * dj
+        di = dist[i] + acc
+        if di < reach_m:
+            keep[m] = i
+            d_new[m] = di
+            m += 1
+    c_out = np.empty(m, dtype=np.int64)
+    k_out = np.empty(m, dtype=np.int64)
+    pc_out = np.empty((m, 3), dtype=np.float64)
+    pk_out = np.empty((m, 3), dtype=np.float64)
+    d_out = np.empty(m, dtype=np.float64)
+    sep_out = np.empty((m, 3), dtype=np.float64)
+    n_out = np.empty((m, 3), dtype=np.float64)
+    for r in range(m):
+        i = keep[r]
+        c_out[r] = comp[i]
+        k_out[r] = obst[i]
+        d_out[r] = d_new[r]
+        for j in range(3):
+            pc_out[r, j] = p_c[i, j] + delta[i, j]
+            pk_out[r, j] = p_k[i, j]
+            sep_out[r, j] = sep[i, j] + delta[i, j]
+            n_out[r, j] = normal[i, j]
+    return c_out, k_out, pc_out, pk_out, d_out, sep_out, n_out
+
+
+def _moved_py(seg: FloatArray, old: FloatArray) -> float:
+    """Largest coordinate change between two (C, 2, 3) arrays."""
+    out = 0.0
+    for c in range(seg.shape[0]):
+        for e in range(2):
+            for j in range(3):
+                out = max(out, abs(seg[c, e, j] - old[c, e, j]))
+    return out
+
+
+def _motion_py(
+    seg: FloatArray,
+    prev_centres: FloatArray,
+    velocity: FloatArray,
+    dt_s: float,
+    tau_s: float,
+    has_prev: bool,
+    comp: IntArray,
+    obst: IntArray,
+    dist: FloatArray,
+    normal: FloatArray,
+    tau_obstacle_m: FloatArray,
+    d_max_m: float,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Centres and low-passed velocities (see Controller.step), and axis_distances."""
+    n_c = seg.shape[0]
+    centres = np.empty((n_c, 3), dtype=np.float64)
+    vel = np.empty((n_c, 3), dtype=np.float64)
+    update = has_prev and dt_s > 0.0
+    alpha = dt_s / (tau_s + dt_s) if update else 0.0
+    for c in range(n_c):
+        for j in range(3):
+            x = 0.5 * (seg[c, 0, j] + seg[c, 1, j])
+            centres[c, j] = x
+            if update:
+                raw = (x - prev_centres[c, j]) / dt_s
+                vel[c, j] = velocity[c, j] + alpha * (raw - velocity[c, j])
+            else:
+                vel[c, j] = velocity[c, j]
+    out = np.full((n_c, 3), d_max_m, dtype=np.float64)
+    for i in range(comp.shape[0]):
+        gap = max(dist[i] - tau_obstacle_m[obst[i]], 0.0)
+        c = comp[i]
+        for j in range(3):
+            rate = abs(normal[i, j])
+            along = gap / rate if rate * d_max_m > gap else d_max_m
+            if along < out[c, j]:
+                out[c, j] = along
+    return centres, vel, out
+
+
+def _forces_py(
+    comp: IntArray,
+    obst: IntArray,
+    dist: FloatArray,
+    normal: FloatArray,
+    sigma_obstacle_m: FloatArray,
+    spread_m: FloatArray,
+    floor: float,
+    velocity: FloatArray,
+    eps_mps: float,
+    gain: float,
+    device2base: FloatArray,
+    newtons_per_unit: float,
+    limit_n: float,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """component_forces, aggregate and to_device (core.forces), fused."""
+    n_c = spread_m.shape[0]
+    comp_force = np.zeros((n_c, 3), dtype=np.float64)
+    for i in range(comp.shape[0]):
+        c = comp[i]
+        d = max(dist[i], 0.0)
+        sk = sigma_obstacle_m[obst[i]]
+        for j in range(3):
+            ss = sk + spread_m[c, j]
+            mag = math.exp(-(d * d) / (2.0 * ss * ss))
+            if mag < floor:
+                mag = 0.0
+            comp_force[c, j] += normal[i, j] * mag
+    force = np.zeros(3, dtype=np.float64)
+    for j in range(3):
+        total = 0.0
+        for c in range(n_c):
+            total += abs(velocity[c, j]) + eps_mps
+        acc = 0.0
+        for c in range(n_c):
+            acc += (abs(velocity[c, j]) + eps_mps) / total * comp_force[c, j]
+        force[j] = gain * acc
+    dev = np.zeros(3, dtype=np.float64)
+    finite = True
+    for j in range(3):
+        x = 0.0
+        for r in range(3):
+            x += device2base[r, j] * force[r]
+        x = x * newtons_per_unit
+        dev[j] = x
+        finite = finite and math.isfinite(x)
+    if not finite or limit_n <= 0.0:
+        return comp_force, force, np.zeros(3, dtype=np.float64)
+    norm = math.sqrt(dev[0] * dev[0] + dev[1] * dev[1] + dev[2] * dev[2])
+    if norm > limit_n:
+        scale = limit_n / norm
+        for j in range(3):
+            dev[j] = dev[j] * scale
+    return comp_force, force, dev
+
+
+_KERNELS: dict[str, Callable[..., Any]] = {}
+_KERNELS_TRIED = False
+
+
+def _kernels() -> dict[str, Callable[..., Any]]:
+    """The compiled kernels (compiled and warmed on first call), or {} without numba."""
+    global _KERNELS_TRIED
+    if _KERNELS_TRIED:
+        return _KERNELS
+    _KERNELS_TRIED = True
+    try:
+        numba = importlib.import_module("numba")
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return _KERNELS
+    # error_model="numpy": a division by zero gives inf/nan as in the numpy reference
+    # (which the validated inputs never reach) instead of raising inside the loop.
+    jit = numba.njit(cache=False, nogil=True, fastmath=False, error_model="numpy")
+    compiled = {
+        "follow": jit(_follow_py),
+        "moved": jit(_moved_py),
+        "motion": jit(_motion_py),
+        "forces": jit(_forces_py),
+    }
+    _warm(compiled)
+    _KERNELS.update(compiled)
+    return _KERNELS
+
+
+def _warm(k: dict[str, Callable[..., Any]]) -> None:
+    """Compile every signature the step uses (read-only and writable arrays)."""
+    seg = np.zeros((3, 2, 3))
+    seg_ro = seg.copy()
+    seg_ro.setflags(write=False)
+    ci = np.zeros(1, dtype=np.int64)
+    v1 = np.zeros(1)
+    v3 = np.zeros((1, 3))
+    c3 = np.zeros((3, 3))
+    for s in (seg, seg_ro):
+        k["moved"](s, seg)
+        k["follow"](s, seg, v1, ci, ci, v3, v3, v1, v3, v3, 1.0)
+        k["motion"](s, c3, c3, 1e-3, 0.02, True, ci, ci, v1, v3, v1, 0.1)
+    k["forces"](ci, ci, v1, v3, v1 + 0.03, c3 + 0.03, 1e-3, c3, 0.01, 1.0, np.eye(3), 2.0, 8.0)
+
+
 class Controller:
     """Holds the static parts of the problem (arm, scene, mapping) and runs steps.
 
@@ -331,6 +550,7 @@ class Controller:
         )
         self._n = len(arm.components)
         self._reach: dict[float, float] = {}
+        self._k = _kernels()
 
     def with_config(self, config: StepConfig) -> Controller:
         """A controller sharing this one's world but with new tunables."""
@@ -373,16 +593,56 @@ class Controller:
         cache = state.cache
         if requery <= 0.0:
             return self.world.query(seg, pose.radii_m, reach_m), None, True
+        k = self._k
         if cache is not None:
-            moved = float(np.abs(seg - cache.segments_in_base).max())
+            if k:
+                moved = float(k["moved"](seg, cache.segments_in_base))
+            else:
+                moved = float(np.abs(seg - cache.segments_in_base).max())
             # Each coordinate moved <= `moved`, so a point moved <= sqrt(3) * moved.
             if moved * 1.7320508075688772 <= requery:
-                return follow(cache, seg, reach_m), cache, False
+                return self._follow(cache, seg, reach_m), cache, False
         wide = self.world.query(seg, pose.radii_m, reach_m + requery)
         new_cache = ProximityCache(np.array(seg), wide, _witness_t(seg, wide))
         if len(wide) and float(wide.signed_distance_m.max()) >= reach_m:
-            return follow(new_cache, seg, reach_m), new_cache, True
+            return self._follow(new_cache, seg, reach_m), new_cache, True
         return wide, new_cache, True
+
+    def _follow(self, cache: ProximityCache, seg: FloatArray, reach_m: float) -> Proximity:
+        """:func:`follow`, through the compiled kernel when there is one."""
+        prox = cache.proximity
+        if not self._k:
+            return follow(cache, seg, reach_m)
+        if len(prox) == 0:
+            return prox
+        return Proximity(
+            *self._k["follow"](
+                seg,
+                cache.segments_in_base,
+                cache.witness_t,
+                prox.component,
+                prox.obstacle,
+                prox.p_component,
+                prox.p_obstacle,
+                prox.signed_distance_m,
+                prox.separation,
+                prox.normal,
+                reach_m,
+            )
+        )
+
+    def _motion(
+        self, state: ControlState, seg: FloatArray, dt_s: float
+    ) -> tuple[FloatArray, FloatArray]:
+        """(C, 3) component centres (segment midpoints) and low-passed velocities, m/s."""
+        # Velocities from consecutive predictions (t -> t+1), low-passed: differencing
+        # the lagging measured pose against the prediction would give spurious speeds.
+        centres = 0.5 * (seg[:, 0, :] + seg[:, 1, :])
+        if state.centres_in_base is None or dt_s <= 0.0:
+            return centres, state.velocity_mps
+        raw = (centres - state.centres_in_base) / dt_s
+        alpha = dt_s / (self.config.velocity_tau_s + dt_s)
+        return centres, state.velocity_mps + alpha * (raw - state.velocity_mps)
 
     def step(
         self,
@@ -413,24 +673,49 @@ class Controller:
         pose = forward(self.arm, ik.q_rad)
         seg = pose.segments_in_base
 
-        # Velocities from consecutive predictions (t -> t+1), low-passed: differencing
-        # the lagging measured pose against the prediction would give spurious speeds.
-        centres = 0.5 * (seg[:, 0, :] + seg[:, 1, :])
-        if state.centres_in_base is None or dt_s <= 0.0:
-            velocity = state.velocity_mps
-        else:
-            raw = (centres - state.centres_in_base) / dt_s
-            alpha = dt_s / (cfg.velocity_tau_s + dt_s)
-            velocity = state.velocity_mps + alpha * (raw - state.velocity_mps)
-
         prox, cache, queried = self.proximity(state, pose, self.reach_m(source))
-        distance = axis_distances(prox, self.tau_obstacle_m, self._n, cfg.d_max_m)
-        spread = source.spreads(distance, np.abs(velocity))
-        comp_force = component_forces(prox, self.sigma_obstacle_m, spread, cfg.force_floor)
-        force_base = aggregate(comp_force, velocity, cfg.weight_floor_mps, cfg.gain)
-        device_force = to_device(
-            force_base, self.mapping.device2base, cfg.newtons_per_unit, cfg.force_limit_n
-        )
+        k = self._k
+        if k:
+            prev = state.centres_in_base
+            centres, velocity, distance = k["motion"](
+                seg,
+                state.velocity_mps if prev is None else prev,  # unused when None
+                state.velocity_mps,
+                dt_s,
+                cfg.velocity_tau_s,
+                prev is not None,
+                prox.component,
+                prox.obstacle,
+                prox.signed_distance_m,
+                prox.normal,
+                self.tau_obstacle_m,
+                cfg.d_max_m,
+            )
+            spread = source.spreads(distance, np.abs(velocity))
+            comp_force, force_base, device_force = k["forces"](
+                prox.component,
+                prox.obstacle,
+                prox.signed_distance_m,
+                prox.normal,
+                self.sigma_obstacle_m,
+                spread,
+                cfg.force_floor,
+                velocity,
+                cfg.weight_floor_mps,
+                cfg.gain,
+                self.mapping.device2base,
+                cfg.newtons_per_unit,
+                cfg.force_limit_n,
+            )
+        else:
+            centres, velocity = self._motion(state, seg, dt_s)
+            distance = axis_distances(prox, self.tau_obstacle_m, self._n, cfg.d_max_m)
+            spread = source.spreads(distance, np.abs(velocity))
+            comp_force = component_forces(prox, self.sigma_obstacle_m, spread, cfg.force_floor)
+            force_base = aggregate(comp_force, velocity, cfg.weight_floor_mps, cfg.gain)
+            device_force = to_device(
+                force_base, self.mapping.device2base, cfg.newtons_per_unit, cfg.force_limit_n
+            )
         min_d = float(prox.signed_distance_m.min()) if len(prox) else float("inf")
         result = StepResult(
             target_in_base=target,
