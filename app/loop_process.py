@@ -34,7 +34,6 @@ import multiprocessing.connection
 import os
 import signal
 import threading
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -43,7 +42,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.safety_loop import (
+    CENTRE_BUTTON,
+    TickScheduler,
+    WallClock,
+    WatchdogConfig,
+    Watchdogs,
+    log,
+)
 from core.fuzzy import RuleBaseError, SpreadSystems
+from core.safety import ArmGuard, ArmGuardConfig, ForceShaper, ShaperConfig, stiffness_for_rate
+from drivers.base import ArmDevice, HapticDevice, HapticReading, LinkState
 
 FloatArray = NDArray[np.float64]
 
@@ -160,6 +169,25 @@ def load_rules_file(path: str | Path) -> SpreadSystems:
 # ------------------------------------------------------------------ the child
 
 
+def _triple(value: Any) -> tuple[float, float, float] | None:
+    """Three floats from an option, or None when absent."""
+    if value is None:
+        return None
+    x, y, z = (float(v) for v in value)
+    return (x, y, z)
+
+
+def _arm_period_s(arm: Any) -> float:
+    """The arm's nominal servo period, seconds: its link profile, else its measured rate."""
+    link = getattr(arm, "link", None)
+    hz = getattr(link, "cycle_hz", None)
+    if not isinstance(hz, int | float) or not hz > 0:
+        hz = getattr(getattr(arm, "info", None), "rates_hz", {}).get("servo")
+    if not isinstance(hz, int | float) or not hz > 0:
+        hz = 50.0  # the USB link's rate: the shortest, so the strictest timeout
+    return 1.0 / float(hz)
+
+
 @dataclass
 class _LoopStats:
     """Timing of the last ~second of ticks (ring buffers), wall clock."""
@@ -203,16 +231,37 @@ class _LoopStats:
         }
 
 
-class _Engine:
+class Engine:
     """Everything the child owns: devices, controller, spread sources, state, statistics.
 
     Built with :func:`app.assemble.assemble`; the devices are chosen here from the
     ``falcon`` / ``arm`` options. The simulated Falcon is held by a scripted hand
     tracing a slow Lissajous figure, so the arm moves near the obstacles with nobody
     at the controls.
+
+    Safety (issue 7): every force passes a :class:`core.safety.ForceShaper` and every
+    joint target an :class:`core.safety.ArmGuard`; :class:`app.safety_loop.Watchdogs`
+    put the engine into ``faulted`` (force zero at once, arm braked, reason recorded
+    and logged) and :meth:`apply` ``reset`` leaves it only once the cause is gone.
+    The Falcon's centre button is an emergency stop.
+
+    Args:
+        options: the loop's settings (see :meth:`app.settings.Settings.loop_options`);
+            safety tunables, all optional: ``overrun_ticks``, ``haptic_timeout_s``,
+            ``arm_period_s``, ``arm_timeout_periods``, ``k_max_n_per_m`` (default:
+            3,000 N/m scaled to the loop rate), ``drift_n_per_s``, ``slew_n_per_s``,
+            ``fade_in_s``, ``max_step_rad``, ``workspace_lo_in_base`` /
+            ``workspace_hi_in_base`` (3 floats each, metres).
+        haptic, arm: devices to use instead of those named in ``options`` (tests wrap
+            simulated devices in :mod:`drivers.faults`); they are opened here.
     """
 
-    def __init__(self, options: Mapping[str, Any]) -> None:
+    def __init__(
+        self,
+        options: Mapping[str, Any],
+        haptic: HapticDevice | None = None,
+        arm: ArmDevice | None = None,
+    ) -> None:
         from app.assemble import Settings as AssemblySettings
         from app.assemble import assemble, motor_map_for
         from core.step import FuzzySpread, StaticSpread
@@ -241,8 +290,10 @@ class _Engine:
         self.method = validate_method(options.get("method", "dynamic"))
         self.rules_version = 1
         falcon_spec = str(options.get("falcon", "sim"))
-        if falcon_spec == "sim":
-            self.haptic: Any = SimFalcon(
+        if haptic is not None:
+            self.haptic: Any = haptic
+        elif falcon_spec == "sim":
+            self.haptic = SimFalcon(
                 ScriptedHand(lissajous()),
                 max_force_n=min(self.controller.config.force_limit_n, 8.9),
             )
@@ -251,8 +302,10 @@ class _Engine:
 
             self.haptic = FalconDevice(PyFtdiTransport, options.get("falcon_firmware"))
         arm_spec = str(options.get("arm", "sim"))
-        if arm_spec == "sim":
-            self.arm: Any = SimArm(motor_map_for(self.asm.arm))
+        if arm is not None:
+            self.arm: Any = arm
+        elif arm_spec == "sim":
+            self.arm = SimArm(motor_map_for(self.asm.arm))
         else:
             from drivers.nxt_arm import NxtArm
 
@@ -274,6 +327,42 @@ class _Engine:
         self.t_s = 0.0
         self.hz = float(options.get("loop_hz", 1000.0))
         self.stats = _LoopStats.create(max(2, int(self.hz)))
+        self._init_safety(options)
+
+    def _init_safety(self, options: Mapping[str, Any]) -> None:
+        geom = self.asm.arm
+        d = ShaperConfig()
+        self.shaper = ForceShaper(
+            ShaperConfig(
+                limit_n=float(self.controller.config.force_limit_n),
+                k_max_n_per_m=float(options.get("k_max_n_per_m", stiffness_for_rate(self.hz))),
+                drift_n_per_s=float(options.get("drift_n_per_s", d.drift_n_per_s)),
+                slew_n_per_s=float(options.get("slew_n_per_s", d.slew_n_per_s)),
+                fade_in_s=float(options.get("fade_in_s", d.fade_in_s)),
+            )
+        )
+        self.guard = ArmGuard(
+            geom,
+            ArmGuardConfig.for_arm(
+                geom,
+                _triple(options.get("workspace_lo_in_base")),
+                _triple(options.get("workspace_hi_in_base")),
+                max_step_rad=float(options.get("max_step_rad", 0.2)),
+            ),
+            self.q_measured,
+        )
+        self.watch = Watchdogs(
+            WatchdogConfig.from_options(options, 1.0 / self.hz, _arm_period_s(self.arm)),
+            np.asarray(geom.q_min_rad, dtype=np.float64),
+            np.asarray(geom.q_max_rad, dtype=np.float64),
+        )
+        self.fault_t_s: float | None = None
+        self.fault_log: list[dict[str, Any]] = []
+        self.arm_refused = 0
+        self.arm_last_issue = ""
+        self.force_limited = 0
+        self._buttons = 0
+        self._haptic_failed = False
 
     @property
     def source(self) -> Any:
@@ -315,18 +404,15 @@ class _Engine:
             if sigma is not None:
                 self.static = self._StaticSpread(sigma)
             self.controller = new_controller
+            self.shaper.configure(
+                replace(self.shaper.config, limit_n=float(new_controller.config.force_limit_n))
+            )
             return self.params()
         if kind == "estop":
-            self.status = "estopped"
-            self.force_n = np.zeros(3)
-            self.arm.brake()
+            self.estop("emergency stop from the console")
             return {"status": self.status}
         if kind == "reset":
-            self.status = "running"
-            self.fault = ""
-            self.force_n = np.zeros(3)
-            self.state = self.controller.initial_state(self.q_measured)
-            return {"status": self.status}
+            return self.reset()
         raise CommandError("kind", f"unknown command {kind!r} (known: {', '.join(COMMANDS)})")
 
     def params(self) -> dict[str, float]:
@@ -338,41 +424,169 @@ class _Engine:
 
     # --------------------------------------------------------------- one tick
 
-    def tick(self, now_s: float, dt_s: float) -> None:
-        """Exchange with the devices and run one control step (force zero unless running)."""
-        self.t_s = now_s
-        reading = self.haptic.exchange(self.force_n, now_s)
-        arm_reading = self.arm.read(now_s)
-        self.device_position = np.asarray(reading.position_m, dtype=np.float64)
-        q_meas = None
-        if arm_reading.fresh:
-            q_meas = np.asarray(arm_reading.q_rad, dtype=np.float64)
-            self.q_measured = q_meas
+    def estop(self, why: str) -> None:
+        """Zero the force at once and brake the arm until a reset (a fault stays a fault)."""
+        if self.status == "running":
+            self.status = "estopped"
+            log.warning("emergency stop at t=%.3f s: %s", self.t_s, why)
+            self._record(why)
+        self._stop_outputs(send_zero=True)
+
+    def reset(self) -> dict[str, Any]:
+        """Leave ``estopped`` or ``faulted`` and resume, fading the force in.
+
+        A fault is left only once its cause is gone (as of the latest tick); otherwise the
+        engine stays faulted and the answer says what is still wrong.
+        """
         if self.status == "faulted":
+            self._reopen_haptic()
+            cause = self.watch.cause()
+            if cause:
+                log.warning("reset refused at t=%.3f s: %s", self.t_s, cause)
+                return {"status": self.status, "fault": self.fault, "refused": cause}
+        log.info(
+            "reset at t=%.3f s (was %s%s)",
+            self.t_s,
+            self.status,
+            f": {self.fault}" * bool(self.fault),
+        )
+        self.status = "running"
+        self.fault = ""
+        self.fault_t_s = None
+        self.force_n = np.zeros(3)
+        self.shaper.reset()
+        self.guard.reset(self.q_measured)
+        self.watch.restart()
+        self.state = self.controller.initial_state(self.q_measured)
+        return {"status": self.status}
+
+    def _reopen_haptic(self) -> None:
+        """A haptic driver that gave up (the Falcon after its missed replies) is opened again.
+
+        Only the haptic device: re-opening the arm would reset its joint references at the
+        home pose, wherever the arm is.
+        """
+        if not self._haptic_failed or self.haptic.info.state is LinkState.CONNECTED:
+            return
+        try:
+            self.haptic.open()
+            reading = self.haptic.exchange(np.zeros(3), self.t_s)
+        except Exception as exc:
+            self.watch.haptic_failed(exc)
+            return
+        self._haptic_failed = False
+        self.watch.check_haptic(reading, self.t_s)
+
+    def _record(self, reason: str) -> None:
+        self.fault_log.append({"t_s": self.t_s, "reason": reason})
+        del self.fault_log[:-20]
+
+    def _stop_outputs(self, send_zero: bool) -> None:
+        """Force zero now (one extra zero-force exchange when the device still answers), brake."""
+        self.force_n = np.zeros(3)
+        self.shaper.zero()
+        if send_zero and not self._haptic_failed:
+            with contextlib.suppress(Exception):
+                self.haptic.exchange(self.force_n, self.t_s)
+        try:
+            self.arm.brake()
+        except Exception as exc:  # an unplugged arm cannot brake; it is already stopped
+            log.debug("brake failed: %r", exc)
+
+    def trip(self, reason: str) -> None:
+        """Enter ``faulted`` with ``reason`` (the first reason is kept until a reset)."""
+        if self.status != "faulted":
+            self.status = "faulted"
+            self.fault = reason
+            self.fault_t_s = self.t_s
+            log.error("fault at t=%.3f s: %s", self.t_s, reason)
+            self._record(reason)
+        self._stop_outputs(send_zero=True)
+
+    def tick(self, now_s: float, dt_s: float) -> None:
+        """Exchange with the devices, check them, run one control step (force zero unless running).
+
+        Nothing raises out of here: a device or step failure trips a fault instead.
+        """
+        self.t_s = now_s
+        reasons: list[str] = []
+        reading: HapticReading | None = None
+        try:
+            reading = self.haptic.exchange(self.force_n, now_s)
+        except Exception as exc:
+            self._haptic_failed = True
+            reasons.append(self.watch.haptic_failed(exc))
+        else:
+            self._haptic_failed = False
+            bad = self.watch.check_haptic(reading, now_s)
+            if bad:
+                reasons.append(bad)
+            else:
+                self.device_position = np.asarray(reading.position_m, dtype=np.float64)
+        q_meas = None
+        try:
+            arm_reading = self.arm.read(now_s)
+        except Exception as exc:
+            reasons.append(self.watch.arm_failed(exc))
+        else:
+            bad = self.watch.check_arm(arm_reading, now_s)
+            if bad:
+                reasons.append(bad)
+            elif arm_reading.fresh:
+                q_meas = np.asarray(arm_reading.q_rad, dtype=np.float64)
+                self.q_measured = q_meas
+        if reasons:
+            self.trip("; ".join(reasons))
+            return
+        assert reading is not None
+        pressed = reading.buttons & ~self._buttons
+        self._buttons = reading.buttons
+        if pressed & CENTRE_BUTTON:
+            self.estop("emergency stop from the Falcon's centre button")
+        if self.status != "running":
             self.force_n = np.zeros(3)
+            self.shaper.zero()
             return
         try:
             result, self.state = self.controller.step(
                 self.state, self.device_position, dt_s, self.source, q_meas
             )
         except Exception as exc:  # a fault must zero the force, not kill the loop
-            self.status = "faulted"
-            self.fault = f"{type(exc).__name__}: {exc}"
-            self.force_n = np.zeros(3)
-            self.arm.brake()
+            self.trip(f"step: {type(exc).__name__}: {exc}")
             return
         self.last = result
-        if self.status == "running":
-            self.force_n = np.asarray(result.device_force_n, dtype=np.float64)
-            self.arm.set_target(result.ik.q_rad, now_s)
-        else:
-            self.force_n = np.zeros(3)
+        shaped = self.shaper.shape(result.device_force_n, self.device_position, dt_s)
+        if shaped.nonfinite:
+            self.trip(f"step: non-finite device force {np.asarray(result.device_force_n).tolist()}")
+            return
+        self.force_limited += int(shaped.limited)
+        self.force_n = shaped.force_n
+        cmd = self.guard.check(result.ik.q_rad, dt_s)
+        if cmd.outcome not in ("ok", "capturing"):
+            self.arm_last_issue = f"{cmd.outcome}: {cmd.reason}"
+        if not cmd.send:
+            self.arm_refused += 1
+            return
+        try:
+            self.arm.set_target(cmd.q_rad, now_s)
+        except Exception as exc:
+            self.trip(self.watch.arm_failed(exc))
+
+    def after_tick(self, start_s: float, work_s: float) -> None:
+        """Timing of a tick just run (the scheduler calls this): statistics and overruns."""
+        self.stats.add(start_s, work_s)
+        reason = self.watch.end_tick(work_s)
+        if reason:
+            self.trip(reason)
+
+    def missed_deadline(self) -> None:
+        self.stats.deadline_misses += 1
 
     def snapshot(self) -> dict[str, Any]:
         return _snapshot(self)
 
 
-def _snapshot(e: _Engine) -> dict[str, Any]:
+def _snapshot(e: Engine) -> dict[str, Any]:
     """The JSON-ready state (SI units; base frame unless the key says device).
 
     Keys: ``t_s``, ``status``, ``fault``, ``method``, ``rules_version``, ``params``,
@@ -380,7 +594,10 @@ def _snapshot(e: _Engine) -> dict[str, Any]:
     (name, position, velocity, distance, spread, force, segment (2x3), radius),
     ``device_force`` (N, device frame), ``device_position`` (m, device frame),
     ``force_in_base``, ``target``, ``q_measured``, ``q_predicted`` (rad), ``in_contact``,
-    ``out_of_reach``, ``devices``, ``scene``, ``notes``.
+    ``out_of_reach``, ``devices``, ``scene``, ``notes``; safety: ``fault_t_s`` (loop time
+    of the fault, or None), ``fault_log`` (the latest faults and stops: t_s, reason),
+    ``safety`` (overruns_in_row, haptic_age_ms, arm_age_ms, haptic_timeout_ms,
+    arm_timeout_ms, fade, force_limited_ticks, k_max_n_per_m, arm_refused, arm_last_issue).
     """
     r = e.last
     comps: list[dict[str, Any]] = []
@@ -410,6 +627,16 @@ def _snapshot(e: _Engine) -> dict[str, Any]:
         "t_s": e.t_s,
         "status": e.status,
         "fault": e.fault,
+        "fault_t_s": e.fault_t_s,
+        "fault_log": list(e.fault_log),
+        "safety": {
+            **e.watch.summary(),
+            "fade": e.shaper.fade,
+            "force_limited_ticks": e.force_limited,
+            "k_max_n_per_m": e.shaper.config.k_max_n_per_m,
+            "arm_refused": e.arm_refused,
+            "arm_last_issue": e.arm_last_issue,
+        },
         "method": e.method,
         "rules_version": e.rules_version,
         "params": e.params(),
@@ -458,7 +685,7 @@ def _child_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     note = _raise_priority(int(options.get("loop_nice", -10)))
     try:
-        engine = _Engine(options)
+        engine = Engine(options)
         rules = engine.systems.to_dict()
     except Exception as exc:
         events.send(("fatal", f"{type(exc).__name__}: {exc}"))
@@ -466,11 +693,8 @@ def _child_main(
     if note:
         engine.notes.append(note)
     events.send(("ready", {"snapshot": engine.snapshot(), "rules": rules}))
-    period = 1.0 / engine.hz
     snap_every = max(1, round(engine.hz / float(options.get("snapshot_hz", 60.0))))
-    t0 = time.perf_counter()
-    deadline = t0
-    prev = 0.0
+    scheduler = TickScheduler(WallClock(), 1.0 / engine.hz)
     try:
         for n in itertools.count():
             if stop.is_set():
@@ -489,23 +713,11 @@ def _child_main(
                     events.send(("ack", cid, False, {"field": exc.field, "reason": exc.reason}))
                 except Exception as exc:
                     events.send(("ack", cid, False, {"field": "", "reason": repr(exc)}))
-            start = time.perf_counter()
-            now = start - t0
-            engine.tick(now, now - prev if n else period)
-            prev = now
-            end = time.perf_counter()
-            engine.stats.add(start, end - start)
-            if n % snap_every == 0:
+            status = engine.status
+            scheduler.run_tick(engine)
+            # A change of status is published at once, not at the next snapshot slot.
+            if n % snap_every == 0 or engine.status != status:
                 events.send(("snapshot", engine.snapshot()))
-            deadline += period
-            slack = deadline - time.perf_counter()
-            if slack > 0:
-                time.sleep(slack)
-            elif slack < -period:
-                # More than a whole tick late: count it and re-anchor instead of
-                # bursting catch-up ticks (the devices take the real time as input).
-                engine.stats.deadline_misses += 1
-                deadline = time.perf_counter()
     except (BrokenPipeError, EOFError, OSError):
         pass  # the parent went away: fall through to zero the force
     finally:

@@ -115,6 +115,10 @@ function setStatus(status, fault) {
   el.className = `badge ${status}`;
   el.dataset.status = status;
   el.textContent = status + (fault ? ` (${fault})` : "");
+  el.title = fault || "";
+  // Reset only means something when stopped or faulted (a fault stays until its cause is gone).
+  const reset = $("reset");
+  if (reset) reset.disabled = status === "running" || status === "offline";
 }
 
 // ------------------------------------------------------------------ method and params
