@@ -30,7 +30,7 @@ from core.step import (
     free_motion_spread_m,
 )
 from drivers.nxt_model import JointDrive, MotorMap
-from drivers.operator_model import OperatorModel, OperatorParams
+from drivers.operator_model import TELEOPERATOR, OperatorModel, OperatorParams
 from drivers.sim_arm import SimArm
 from drivers.sim_falcon import SimFalcon
 
@@ -232,10 +232,56 @@ def task_path_in_base(scene: Scene) -> np.ndarray:
     return np.array(pts)
 
 
+def task_widths_in_base(scene: Scene, arm: ArmGeometry) -> np.ndarray | None:
+    """(N,) free width for the tip at each point of :func:`task_path_in_base`, metres.
+
+    The scene's ``task.opening_m`` (one per centre-line vertex: the wall-to-wall
+    opening a person sees) less the gripper's diameter: how far the gripper can move
+    across the corridor before it touches. Start and end take the nearest vertex's
+    value. None when the task gives no openings.
+
+    Raises:
+        SettingsError: ``task.opening_m`` is not one positive number per centre-line
+            vertex, or leaves no room for the gripper.
+    """
+    task = scene.task or {}
+    raw = task.get("opening_m")
+    if raw is None:
+        return None
+    n = len(task.get("centerline", []))
+    try:
+        opening = np.array(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SettingsError(f"task.opening_m: expected {n} numbers, got {raw!r}") from None
+    if opening.shape != (n,) or not np.all(np.isfinite(opening)):
+        raise SettingsError(f"task.opening_m: expected {n} finite numbers, one per vertex")
+    free = opening - 2.0 * float(arm.capsule_radii_m[-1])
+    if np.any(free <= 0.0):
+        raise SettingsError("task.opening_m: every opening must be wider than the gripper")
+    out = list(free)
+    if "start" in task:
+        out.insert(0, out[0])
+    if "end" in task:
+        out.append(out[-1])
+    return np.array(out)
+
+
 def operator_for(asm: Assembly, seed: int, params: OperatorParams | None = None) -> OperatorModel:
-    """An operator who knows where the corridor is: the task path mapped into device space."""
+    """An operator who knows where the corridor is: the task path mapped into device space.
+
+    The person also sees how wide the corridor is (``task.opening_m``) and which way
+    is up: the same for every method, never which method runs.
+    """
     path = asm.mapping.to_device(task_path_in_base(asm.scene))
-    return OperatorModel(path, params, seed=seed)
+    widths = task_widths_in_base(asm.scene, asm.arm)
+    params = TELEOPERATOR if params is None else params
+    if widths is None:
+        return OperatorModel(path, params, seed=seed)
+    c = np.asarray(asm.mapping.base_centre_m, dtype=np.float64)
+    up = asm.mapping.to_device(c + np.array([0.0, 0.0, 1.0])) - asm.mapping.to_device(c)
+    return OperatorModel(
+        path, params, seed=seed, width_m=widths / asm.mapping.scale, up_in_device=up
+    )
 
 
 def tip_in_device(asm: Assembly, q_rad: np.ndarray) -> np.ndarray:

@@ -100,6 +100,12 @@ class OperatorParams:
         drift_time_constant_s: correlation time of the drift, s.
         done_tolerance_m: the task is done when the intent reached the end and the tip is
             this close to the final waypoint, m.
+        steering_time_s: ``tau`` of the steering law (Accot & Zhai 1997): where the
+            path is given a free width ``W`` (see :class:`OperatorModel`), the preferred
+            speed is ``min(cruise, W / tau)``; seconds. Unused without widths.
+        tolerance_fraction: minimum intervention (Todorov & Jordan 2002): a seen lateral
+            error smaller than this fraction of the local free half-width is not
+            corrected (a dead band); only the excess is. Unused without widths.
     """
 
     cruise_speed_mps: float = 0.02
@@ -120,6 +126,8 @@ class OperatorParams:
     drift_rms_m: float = 2.0e-3
     drift_time_constant_s: float = 3.0
     done_tolerance_m: float = 3.0e-3
+    steering_time_s: float = 1.0
+    tolerance_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         positive = (
@@ -129,6 +137,7 @@ class OperatorParams:
             "hand_stiffness_n_per_m",
             "drift_time_constant_s",
             "done_tolerance_m",
+            "steering_time_s",
         )
         non_negative = (
             "hand_damping_ns_per_m",
@@ -141,6 +150,7 @@ class OperatorParams:
             "projection_window_m",
             "tremor_rms_m",
             "drift_rms_m",
+            "tolerance_fraction",
         )
         for name in positive + non_negative:
             value = getattr(self, name)
@@ -152,6 +162,11 @@ class OperatorParams:
                 raise OperatorModelError(f"{name}: must be > 0, got {value!r}")
             if value < 0.0:
                 raise OperatorModelError(f"{name}: must be >= 0, got {value!r}")
+        if self.tolerance_fraction >= 1.0:
+            raise OperatorModelError(
+                f"tolerance_fraction: must be < 1 (a fraction of the free half-width), "
+                f"got {self.tolerance_fraction!r}"
+            )
         band = self.tremor_band_hz
         if (
             not isinstance(band, tuple)
@@ -211,6 +226,11 @@ class OperatorParams:
 
 def _validate_path(path_in_device: ArrayLike) -> FloatArray:
     """Return the path as (N, 3) float64 with repeated consecutive waypoints merged."""
+    return _validate_path_keep(path_in_device)[0]
+
+
+def _validate_path_keep(path_in_device: ArrayLike) -> tuple[FloatArray, list[int]]:
+    """The path as (N, 3) float64, repeats merged, and the indices of the kept waypoints."""
     try:
         path = np.array(path_in_device, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -226,7 +246,29 @@ def _validate_path(path_in_device: ArrayLike) -> FloatArray:
     for i in range(1, path.shape[0]):
         if float(np.linalg.norm(path[i] - path[keep[-1]])) > _MIN_SEGMENT_M:
             keep.append(i)
-    return path[keep]
+    return path[keep], keep
+
+
+def _validate_widths(width_m: ArrayLike, n_in: int, keep: list[int]) -> list[float]:
+    """Free widths per (kept) waypoint, metres, each finite and > 0."""
+    try:
+        w = np.array(width_m, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise OperatorModelError(f"width_m: not a numeric array ({exc})") from None
+    if w.shape != (n_in,):
+        raise OperatorModelError(
+            f"width_m: expected shape ({n_in},), one per waypoint, got {w.shape}"
+        )
+    if not np.all(np.isfinite(w) & (w > 0.0)):
+        bad = int(np.argmax(~(np.isfinite(w) & (w > 0.0))))
+        raise OperatorModelError(f"width_m: waypoint {bad} has {w[bad]!r}; must be finite and > 0")
+    return [float(w[i]) for i in keep]
+
+
+# Arc-length step of the table that maps path length to steering effort, metres.
+_EFFORT_STEP_M = 5e-4
+# Tremor is precomputed for this many internal steps at a time (one numpy call).
+_TREMOR_BLOCK = 1024
 
 
 Vec3 = tuple[float, float, float]
@@ -265,6 +307,15 @@ class OperatorModel:
             waypoint means "hold here"). Repeated consecutive waypoints are merged.
         params: the model's tunables.
         seed: seed of the ``numpy.random.Generator`` that draws tremor and drift.
+        width_m: (N,) the free width the person sees at each waypoint, device frame,
+            metres (how far the tip may move across the path before it touches; linear
+            in arc length between waypoints), or None. With widths, the preferred speed
+            follows the steering law and small lateral errors inside the dead band of
+            ``tolerance_fraction`` are left alone (see :class:`OperatorParams`).
+        up_in_device: (3,) the vertical, device frame, or None. With widths, the dead
+            band applies to the horizontal part of the lateral error only: a person
+            holds the gripper's height above the table (the vertical error is always
+            corrected).
 
     The hand starts at rest on the first waypoint. Each :meth:`step` advances the
     model by ``dt_s`` given the force the device renders and the tip the person sees.
@@ -279,11 +330,22 @@ class OperatorModel:
         path_in_device: ArrayLike,
         params: OperatorParams | None = None,
         seed: int | None = 0,
+        width_m: ArrayLike | None = None,
+        up_in_device: ArrayLike | None = None,
     ) -> None:
         self.params = params if params is not None else OperatorParams()
         if not isinstance(self.params, OperatorParams):
             raise OperatorModelError(f"params: expected OperatorParams, got {type(params)}")
-        self._path = _validate_path(path_in_device)
+        n_in = int(np.shape(path_in_device)[0]) if np.ndim(path_in_device) >= 1 else 0
+        self._path, keep = _validate_path_keep(path_in_device)
+        widths = None if width_m is None else _validate_widths(width_m, n_in, keep)
+        self._up: Vec3 | None = None
+        if up_in_device is not None:
+            u = _as_vec3(up_in_device, "up_in_device")
+            n_u = math.sqrt(_dot(u, u))
+            if n_u == 0.0:
+                raise OperatorModelError("up_in_device: must not be the zero vector")
+            self._up = (u[0] / n_u, u[1] / n_u, u[2] / n_u)
         seg = np.diff(self._path, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
         s_vertex = np.concatenate(([0.0], np.cumsum(seg_len)))
@@ -297,11 +359,17 @@ class OperatorModel:
         self.length_m = self._s_vertex[-1]
 
         p = self.params
-        # Nominal timing of the intent: a smooth trapezoid in speed. If the path is too
-        # short to reach cruise speed, the peak speed drops so the two ramps just fit.
-        self._peak_speed_mps = min(p.cruise_speed_mps, self.length_m / p.ramp_time_s)
+        self._widths = widths
+        self._init_effort()
+        # Nominal timing of the intent: a smooth trapezoid in speed over the *effort*
+        # length (the arc length, stretched where the steering law asks for less than
+        # cruise speed). If the path is too short to reach cruise speed, the peak speed
+        # drops so the two ramps just fit.
+        self._peak_speed_mps = min(p.cruise_speed_mps, self.effort_length_m / p.ramp_time_s)
         self.nominal_duration_s = (
-            self.length_m / self._peak_speed_mps + p.ramp_time_s if self.length_m > 0 else 0.0
+            self.effort_length_m / self._peak_speed_mps + p.ramp_time_s
+            if self.length_m > 0
+            else 0.0
         )
 
         self._rng = np.random.default_rng(seed)
@@ -319,8 +387,59 @@ class OperatorModel:
         self._felt: Vec3 = (0.0, 0.0, 0.0)
         self._seen: deque[tuple[float, Vec3]] = deque()
         self._latest_tip: Vec3 | None = None
+        self._tremor_block: list[list[float]] = []
+        self._tremor_i = 0
+        self._tremor_h = -1.0
+        self._decay_h = -1.0
+        self._feel_a = 0.0
+        self._drift_decay = 1.0
+        self._drift_kick = 0.0
 
     # --- construction helpers -------------------------------------------------
+
+    def _init_effort(self) -> None:
+        """Tabulate the effort length sigma(s) = integral of max(1, v_cruise tau / W(s)) ds.
+
+        The steering law (Accot & Zhai 1997) says the speed a person can keep in a
+        tunnel of width W is W / tau; the intent runs at ``min(cruise, W / tau)``, i.e.
+        at cruise speed in "effort" length. Without widths sigma = s.
+        """
+        self._eff_s: list[float] = [0.0, self.length_m]
+        self._eff_sigma: list[float] = [0.0, self.length_m]
+        self.effort_length_m = self.length_m
+        widths = self._widths
+        if widths is None or not self._seg_len:
+            return
+        vt = self.params.cruise_speed_mps * self.params.steering_time_s
+        s_grid: list[float] = [0.0]
+        for i, n_len in enumerate(self._seg_len):
+            k = max(2, math.ceil(n_len / _EFFORT_STEP_M))
+            s_grid.extend((self._s_vertex[i] + n_len * np.arange(1, k + 1) / k).tolist())
+        s_arr = np.array(s_grid)
+        w_arr = np.interp(s_arr, np.array(self._s_vertex), np.array(widths))
+        rate = np.maximum(1.0, vt / w_arr)
+        sigma = np.concatenate(([0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(s_arr))))
+        self._eff_s = s_arr.tolist()
+        self._eff_sigma = sigma.tolist()
+        self.effort_length_m = float(sigma[-1])
+
+    def _s_of_sigma(self, sigma_m: float) -> float:
+        """Arc length (m) at effort length ``sigma_m``, linear in the table."""
+        sig = self._eff_sigma
+        i = min(max(bisect.bisect_right(sig, sigma_m) - 1, 0), len(sig) - 2)
+        s0, s1, g0, g1 = self._eff_s[i], self._eff_s[i + 1], sig[i], sig[i + 1]
+        return s0 + (s1 - s0) * (sigma_m - g0) / (g1 - g0) if g1 > g0 else s0
+
+    def width_at(self, s_m: float) -> float:
+        """Free width at arc length ``s_m``, device frame, metres (inf without widths)."""
+        w = self._widths
+        if w is None:
+            return math.inf
+        if len(w) == 1:
+            return w[0]
+        i = self._segment_at(s_m)
+        u = min(max((s_m - self._s_vertex[i]) / self._seg_len[i], 0.0), 1.0)
+        return w[i] + (w[i + 1] - w[i]) * u
 
     def _init_tremor(self) -> None:
         """Draw the tremor's sinusoids and the muscle-force amplitude of each.
@@ -457,18 +576,24 @@ class OperatorModel:
 
     def _nominal_s(self, theta_s: float) -> float:
         """Arc length reached at nominal time ``theta_s`` on the smooth trapezoid, metres."""
+        if self._widths is None:
+            return self._nominal_sigma(theta_s)
+        return self._s_of_sigma(self._nominal_sigma(theta_s))
+
+    def _nominal_sigma(self, theta_s: float) -> float:
+        """Effort length reached at nominal time ``theta_s`` on the smooth trapezoid, m."""
         v = self._peak_speed_mps
         T = self.nominal_duration_s
         ta = self.params.ramp_time_s
         if theta_s <= 0.0:
             return 0.0
         if theta_s >= T:
-            return self.length_m
+            return self.effort_length_m
         if theta_s < ta:
             return v * ta * _smoothstep5_integral(theta_s / ta)
         if theta_s <= T - ta:
             return 0.5 * v * ta + v * (theta_s - ta)
-        return self.length_m - v * ta * _smoothstep5_integral((T - theta_s) / ta)
+        return self.effort_length_m - v * ta * _smoothstep5_integral((T - theta_s) / ta)
 
     def nominal_speed_mps(self, theta_s: float) -> float:
         """Speed of the intent at nominal time ``theta_s`` with no resistance, m/s."""
@@ -477,7 +602,12 @@ class OperatorModel:
         ta = self.params.ramp_time_s
         if theta_s <= 0.0 or theta_s >= T:
             return 0.0
-        return v * min(_smoothstep5(theta_s / ta), _smoothstep5((T - theta_s) / ta))
+        v_sigma = v * min(_smoothstep5(theta_s / ta), _smoothstep5((T - theta_s) / ta))
+        if self._widths is None:
+            return v_sigma
+        # d s / d sigma = 1 / max(1, v_cruise tau / W(s)): the steering law's slow-down.
+        w = self.width_at(self._nominal_s(theta_s))
+        return v_sigma / max(1.0, self.params.cruise_speed_mps * self.params.steering_time_s / w)
 
     def _intent(self) -> Vec3:
         p, c, d = self._point_at(self._s_m), self._corr, self._drift
@@ -574,12 +704,58 @@ class OperatorModel:
             return seen[0][1]
         return None
 
+    def _set_step(self, h: float) -> None:
+        """Cache the per-step constants of a step length ``h`` (it rarely changes)."""
+        p = self.params
+        self._decay_h = h
+        if p.feel_time_constant_s > 0.0:
+            self._feel_a = 1.0 - math.exp(-h / p.feel_time_constant_s)
+        decay = math.exp(-h / p.drift_time_constant_s)
+        self._drift_decay = decay
+        self._drift_kick = p.drift_rms_m * math.sqrt(1.0 - decay * decay)
+
+    def _tremor_next(self, h: float) -> Vec3:
+        """The tremor force at ``t_s`` (already advanced by ``h``), from a precomputed block.
+
+        One numpy evaluation covers ``_TREMOR_BLOCK`` steps of length ``h``: the sum of
+        sinusoids is the hot spot of a pure-Python step. A change of ``h`` restarts it.
+        """
+        if h != self._tremor_h or self._tremor_i >= len(self._tremor_block):
+            t = self.t_s + h * np.arange(_TREMOR_BLOCK)
+            ph = self._tremor_omega[None] * t[:, None, None] + self._tremor_phase_rad[None]
+            self._tremor_block = (np.sin(ph) * self._tremor_force_amp_n[None]).sum(axis=2).tolist()
+            self._tremor_i = 0
+            self._tremor_h = h
+        v = self._tremor_block[self._tremor_i]
+        self._tremor_i += 1
+        return (v[0], v[1], v[2])
+
+    def _dead_band(self, err: Vec3) -> Vec3:
+        """Minimum intervention: shrink the horizontal lateral error by the dead band."""
+        band = self.params.tolerance_fraction * 0.5 * self.width_at(self._s_m)
+        up = self._up
+        if up is not None:
+            e_up = _dot(err, up)
+            vert: Vec3 = (up[0] * e_up, up[1] * e_up, up[2] * e_up)
+            horiz: Vec3 = (err[0] - vert[0], err[1] - vert[1], err[2] - vert[2])
+        else:
+            vert, horiz = (0.0, 0.0, 0.0), err
+        n_h = math.sqrt(_dot(horiz, horiz))
+        keep = max(0.0, 1.0 - band / n_h) if n_h > 0.0 else 0.0
+        return (
+            vert[0] + keep * horiz[0],
+            vert[1] + keep * horiz[1],
+            vert[2] + keep * horiz[2],
+        )
+
     def _substep(self, h: float, f: Vec3) -> None:
         p = self.params
+        if h != self._decay_h:
+            self._set_step(h)
 
         # Voluntary reaction to force: what the person "feels" is a low-passed force.
         if p.feel_time_constant_s > 0.0:
-            a = 1.0 - math.exp(-h / p.feel_time_constant_s)
+            a = self._feel_a
             g = self._felt
             self._felt = (
                 g[0] + a * (f[0] - g[0]),
@@ -605,6 +781,8 @@ class OperatorModel:
                 err: Vec3 = (seen[0] - end[0], seen[1] - end[1], seen[2] - end[2])
             else:
                 err = self._lateral_error(seen)
+                if self._widths is not None:
+                    err = self._dead_band(err)
             k = h * p.visual_gain_per_s
             c = self._corr
             corr = (c[0] - k * err[0], c[1] - k * err[1], c[2] - k * err[2])
@@ -616,8 +794,7 @@ class OperatorModel:
 
         # Slow drift of the aim: an Ornstein-Uhlenbeck process, exact for any step.
         if p.drift_rms_m > 0.0:
-            decay = math.exp(-h / p.drift_time_constant_s)
-            kick = p.drift_rms_m * math.sqrt(1.0 - decay * decay)
+            decay, kick = self._drift_decay, self._drift_kick
             z = self._normals3()
             d = self._drift
             self._drift = (
@@ -633,7 +810,7 @@ class OperatorModel:
         # a relaxed pen-hold grip (Israr, Choi & Tan 2006) is lighter, so less mass here.
         self.t_s += h
         target = self._intent()
-        tremor = self._tremor_at(self.t_s) if p.tremor_rms_m > 0.0 else (0.0, 0.0, 0.0)
+        tremor = self._tremor_next(h) if p.tremor_rms_m > 0.0 else (0.0, 0.0, 0.0)
         k_h, c_h, m_h = p.hand_stiffness_n_per_m, p.hand_damping_ns_per_m, p.hand_mass_kg
         x, v = self._x, self._v
         v = (
@@ -670,3 +847,12 @@ class OperatorModel:
         self._x = (xs[0], xs[1], xs[2])
         self._v = (vs[0], vs[1], vs[2])
         return True
+
+
+#: The person of the headless corridor experiment (docs/EXPERIMENT.md): the defaults,
+#: except for the slow drift of the aim. Between visual corrections (and inside the
+#: dead band of minimum intervention) the hand is effectively unattended, and an
+#: unattended hand drifts by several millimetres to centimetres over seconds (Wann &
+#: Ibrahim 1992, Exp. Brain Res. 91:162; Brown, Rosenbaum & Sainburg 2003, J.
+#: Neurophysiol. 90:3105): 3 mm RMS per axis with a 3 s correlation time.
+TELEOPERATOR = OperatorParams(drift_rms_m=3.0e-3)

@@ -72,3 +72,23 @@ def test_failed_trial_is_counted(asm) -> None:  # type: ignore[no-untyped-def]
     m = doc["methods"]["static"]
     assert m["failed"] == 1 and m["succeeded"] == 0
     assert m["time_s"]["total"] == {"mean": None, "sd": None}
+
+
+def test_corridor_task_geometry_and_the_operator_it_gives(asm) -> None:  # type: ignore[no-untyped-def]
+    from app.assemble import operator_for, task_widths_in_base
+    from drivers.sim_falcon import SimFalcon
+
+    # Walls of three stacked bricks on the table; the tip travels inside, below their tops.
+    tops = [o.position_m[2] + o.shape.size_m[2] / 2 for o in asm.scene.obstacles]
+    np.testing.assert_allclose(tops, 0.035)
+    line = np.asarray(asm.scene.task["centerline"])
+    assert np.all(line[:, 2] < 0.035)
+    # Free width = opening - gripper diameter (3 cm): 7 cm wide, 2 cm narrow.
+    w = task_widths_in_base(asm.scene, asm.arm)
+    np.testing.assert_allclose(w, [0.07, 0.07, 0.07, 0.02, 0.02, 0.02, 0.02], atol=1e-12)
+    op = operator_for(asm, 0)
+    # Scale 2: the whole path fits the Falcon's +-5 cm travel (attach checks it).
+    SimFalcon(op)
+    assert op.length_m == pytest.approx(0.195 / 2.0)
+    assert op.width_at(0.0) == pytest.approx(0.035)
+    assert op.width_at(op.length_m) == pytest.approx(0.01)

@@ -397,3 +397,69 @@ def test_a_long_pause_is_skipped_not_simulated() -> None:
     assert hand.t_s == pytest.approx(0.2)
     dev.exchange(np.zeros(3), 100.001)  # and the time base moved on: one more step
     assert hand.t_s == pytest.approx(0.201)
+
+
+# --- corridor widths: steering law and minimum intervention ---------------------
+
+# A 4 cm path whose free width narrows from 4 cm to 1 cm halfway (a step, over 1 mm).
+PATH_STEP = np.array(
+    [[-0.02, 0.0, 0.125], [0.0, 0.0, 0.125], [0.001, 0.0, 0.125], [0.02, 0.0, 0.125]]
+)
+WIDTH_STEP = np.array([0.04, 0.04, 0.01, 0.01])
+
+
+def test_steering_law_slows_the_intent_where_the_path_is_narrow() -> None:
+    p = OperatorParams(cruise_speed_mps=0.02, ramp_time_s=0.2, steering_time_s=1.0)
+    op = OperatorModel(PATH_STEP, p, seed=0, width_m=WIDTH_STEP)
+    # Wide half: W / tau = 4 cm/s > cruise, so cruise; narrow half: 1 cm/s.
+    # Effort length = 2 cm + 1.9 cm * 2 (twice the effort) + the 1 mm taper (~1.3 mm).
+    assert op.effort_length_m == pytest.approx(0.02 + 0.019 * 2.0 + 0.0013, abs=3e-4)
+    assert op.nominal_duration_s == pytest.approx(op.effort_length_m / 0.02 + 0.2)
+    t_wide, t_narrow = 0.5, op.nominal_duration_s - 0.5
+    assert op.nominal_speed_mps(t_wide) == pytest.approx(0.02, rel=1e-6)
+    assert op.nominal_speed_mps(t_narrow) == pytest.approx(0.01, rel=1e-3)
+    plain = OperatorModel(PATH_STEP, p, seed=0)
+    assert plain.nominal_duration_s == pytest.approx(0.04 / 0.02 + 0.2)
+
+
+def _corrected_offset(
+    width_m: float, offset_m: float, up: tuple[float, float, float] | None
+) -> float:
+    """Show a tip held ``offset_m`` off the path along +y for 0.5 s; the aim's shift then."""
+    p = OperatorParams(tremor_rms_m=0.0, drift_rms_m=0.0, tolerance_fraction=0.5)
+    path = np.array([[0.0, 0.0, 0.125], [0.0, 0.0, 0.085]])
+    op = OperatorModel(path, p, seed=0, width_m=[width_m, width_m], up_in_device=up)
+    tip = np.array([0.0, offset_m, 0.125])
+    for _ in range(500):
+        op.step(1e-3, np.zeros(3), tip)
+    return float(op._corr[1])
+
+
+def test_dead_band_leaves_small_errors_alone_and_corrects_the_excess() -> None:
+    # Width 2 cm: half-width 1 cm, dead band 5 mm. Sideways (x is horizontal here).
+    assert _corrected_offset(0.02, 0.004, up=None) == 0.0
+    # Outside the band only the 3 mm excess drives the correction: gain 2/s for the
+    # 0.3 s after the 0.2 s reaction delay gives 1.8 mm (the whole 8 mm would give 4.8).
+    assert _corrected_offset(0.02, 0.008, up=None) == pytest.approx(-0.0018, rel=0.02)
+    # With y as the vertical the same error is a height error: always corrected in full.
+    assert _corrected_offset(0.02, 0.004, up=(0.0, 1.0, 0.0)) == pytest.approx(-0.0024, rel=0.02)
+
+
+def test_widths_are_validated() -> None:
+    with pytest.raises(OperatorModelError, match="width_m"):
+        OperatorModel(PATH_X, width_m=[0.01])
+    with pytest.raises(OperatorModelError, match="width_m: waypoint 1"):
+        OperatorModel(PATH_X, width_m=[0.01, 0.0])
+    with pytest.raises(OperatorModelError, match="up_in_device"):
+        OperatorModel(PATH_X, width_m=[0.01, 0.01], up_in_device=(0.0, 0.0, 0.0))
+    with pytest.raises(OperatorModelError, match="tolerance_fraction"):
+        OperatorParams(tolerance_fraction=1.0)
+
+
+def test_precomputed_tremor_is_the_tremor_force() -> None:
+    op = OperatorModel(PATH_X, OperatorParams(drift_rms_m=0.0), seed=4)
+    for k in range(1, 2500):  # across more than two blocks
+        op.t_s = k * 1e-3
+        got = op._tremor_next(1e-3)
+        if k in (1, 1023, 1024, 1025, 2049):
+            np.testing.assert_allclose(got, op.tremor_force_n(k * 1e-3), atol=1e-12)
