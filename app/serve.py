@@ -2,8 +2,11 @@
 
 Starts uvicorn with :func:`app.server.create_app`; the app's lifespan starts the
 1 kHz loop in its own process and the viser server, so everything runs before
-any browser connects. Prints one URL to open. Ctrl-C stops the loop (forces
-zeroed, arm braked) and exits with status 0.
+any browser connects. Prints one URL to open and, when the console asks for a
+token (any non-loopback ``--host``, or ``--auth on``), the token on its own line
+as ``token: <token>``: open the URL once with ``?token=<token>`` (the browser
+then keeps it in a cookie) or send ``Authorization: Bearer <token>``. Ctrl-C
+stops the loop (forces zeroed, arm braked) and exits with status 0.
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ from typing import Any
 from pydantic import ValidationError
 
 from app.settings import Settings, SettingsFileError
+
+WS_MAX_BYTES = 1024 * 1024
+"""Largest WebSocket message a client may send, bytes."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -41,6 +47,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--config", metavar="FILE", type=Path, help="settings file (.toml or .json)"
     )
     parser.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
+    parser.add_argument(
+        "--auth",
+        choices=("auto", "on", "off"),
+        help="require a token: auto (unless bound to loopback), on, off (loopback only)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
@@ -50,7 +61,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         pydantic.ValidationError, SettingsFileError: a bad value, naming the field.
     """
     given: dict[str, Any] = {}
-    keys = ("host", "port", "viser_port", "scene", "rules", "method", "falcon", "arm")
+    keys = ("host", "port", "viser_port", "scene", "rules", "method", "falcon", "arm", "auth")
     for key in (*keys, "falcon_firmware"):
         value = getattr(args, key, None)
         if value is not None:
@@ -84,7 +95,15 @@ def run(args: argparse.Namespace) -> int:
 
     app = create_app(settings)
     config = uvicorn.Config(
-        app, host=settings.host, port=settings.port, log_level="warning", lifespan="on"
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level="warning",
+        lifespan="on",
+        # The viser client's messages are small (camera, GUI events); uvicorn's
+        # default allows 16 MiB per WebSocket message.
+        ws_max_size=WS_MAX_BYTES,
+        server_header=False,
     )
     server = uvicorn.Server(config)
     original_startup = server.startup
@@ -93,6 +112,10 @@ def run(args: argparse.Namespace) -> int:
         await original_startup(sockets=sockets)
         if server.started:
             print(f"fuzzyforce console: open {console_url(settings)}  (Ctrl-C stops)", flush=True)
+            token: str | None = app.state.auth_token
+            if token is not None:
+                print("the console asks for a token: open the URL once with ?token=<token>")
+                print(f"token: {token}", flush=True)
 
     server.startup = startup  # type: ignore[method-assign]
     # uvicorn turns Ctrl-C into a graceful shutdown (the lifespan stops the loop), then

@@ -9,6 +9,10 @@ start-up whether or not a browser is open. Routes:
 * ``/api/...`` one router per resource (rules, state, method, params, control),
   OpenAPI at ``/docs``;
 * ``/viser/`` the 3D view on the same origin (see :mod:`app.api.viser_proxy`).
+
+Every route sits behind :class:`app.auth.ConsoleGuard`: a token when auth is on
+(``app.state.auth_token``; generated here unless the settings give one), the
+loopback ``Host`` check when it is off, no cross-origin writes, bounded bodies.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.api import control, method, params, rules, state, viser_proxy
+from app.auth import MAX_BODY_BYTES, ConsoleGuard, auth_enabled, new_token
 from app.loop_process import LoopProcess
 from app.settings import Settings
 
@@ -79,6 +84,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = cfg
+    token: str | None = None
+    if auth_enabled(cfg.auth, cfg.host):
+        token = cfg.token.get_secret_value() if cfg.token is not None else new_token()
+    app.state.auth_token = token
+    app.add_middleware(ConsoleGuard, token=token, max_body_bytes=MAX_BODY_BYTES)
     app.state.loop = None
     app.state.viser_port = None
     for module in (rules, state, method, params, control, viser_proxy):

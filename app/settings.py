@@ -16,22 +16,26 @@ Example config file (``console.toml``)::
     method = "dynamic"
     falcon = "sim"
     arm = "sim"
+    auth = "auto"               # "on": always ask for the token; "off": loopback only
+    token = "..."               # optional; unset: a fresh token at every start
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic.fields import FieldInfo
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
 ENV_PREFIX = "FUZZYFORCE_"
 CONFIG_ENV = ENV_PREFIX + "CONFIG"
+_TOKEN_RE = re.compile(r"[A-Za-z0-9_.~-]{16,256}")
 
 
 class SettingsFileError(ValueError):
@@ -108,6 +112,11 @@ class Settings(BaseSettings):
         loop_nice: the loop process's nice value (lower runs first; below 0 needs
             privileges and is skipped, with a note in the state, without them).
         viser: start the viser 3D view (tests may turn it off).
+        auth: ``auto`` (a token is required unless ``host`` is loopback), ``on`` (always
+            required) or ``off`` (never; refused unless ``host`` is loopback). See
+            :mod:`app.auth`.
+        token: the token to require when auth is on; None: a random one per start,
+            printed once. 16-256 URL-safe characters.
         config_file: the config file these settings were read from, if any.
     """
 
@@ -130,6 +139,8 @@ class Settings(BaseSettings):
     scene_hz: float = Field(default=30.0, gt=0.0, le=120.0)
     loop_nice: int = Field(default=-10, ge=-20, le=19)
     viser: bool = True
+    auth: Literal["auto", "on", "off"] = "auto"
+    token: SecretStr | None = None
     config_file: Path | None = None
 
     @field_validator("falcon")
@@ -158,6 +169,25 @@ class Settings(BaseSettings):
         if value is not None and not value.is_file():
             raise ValueError(f"no such file: {value}")
         return value
+
+    @field_validator("token")
+    @classmethod
+    def _check_token(cls, value: SecretStr | None) -> SecretStr | None:
+        # The token travels in a header, a cookie and a query string: keep it to
+        # characters that need no quoting in any of them.
+        if value is not None and not _TOKEN_RE.fullmatch(value.get_secret_value()):
+            raise ValueError("must be 16-256 characters from A-Z a-z 0-9 - _ . ~")
+        return value
+
+    @model_validator(mode="after")
+    def _check_auth(self) -> Settings:
+        from app.auth import is_loopback
+
+        if self.auth == "off" and not is_loopback(self.host):
+            raise ValueError(
+                f"auth: 'off' is only allowed on a loopback host (host is {self.host!r})"
+            )
+        return self
 
     @classmethod
     def settings_customise_sources(

@@ -10,6 +10,7 @@ from fastapi.responses import PlainTextResponse
 
 from app.api.deps import LoopDep
 from app.api.errors import REFUSED, refuse, unavailable
+from app.api.limits import check_rule_limits, surface_points
 from app.loop_process import CommandError, LoopUnavailableError
 from core.fis import FisError, from_fis, to_fis
 from core.fuzzy import RuleBase, RuleBaseError, SpreadModel
@@ -25,8 +26,13 @@ def get_rules(loop: LoopDep) -> dict[str, Any]:
 
 @router.put("", responses=REFUSED)
 def put_rules(loop: LoopDep, body: dict[str, Any] = Body(...)) -> dict[str, Any]:  # noqa: B008
-    """Replace the rule base; 422 names the JSON path of the first problem, nothing changes."""
+    """Replace the rule base; 422 names the JSON path of the first problem, nothing changes.
+
+    Besides ``core.fuzzy``'s limits, each system's ``spread.points x rules`` must be
+    <= 65,536 and there are at most 9 overrides (see :mod:`app.api.limits`).
+    """
     try:
+        check_rule_limits(body)
         return loop.set_rules(body)
     except CommandError as exc:
         refuse(exc)
@@ -69,6 +75,7 @@ async def put_rules_fis(request: Request, loop: LoopDep) -> dict[str, Any]:
     except (FisError, RuleBaseError) as exc:
         refuse(CommandError("fis", str(exc)))
     try:
+        check_rule_limits(rb.to_dict())
         return loop.set_rules(rb.to_dict())
     except CommandError as exc:
         refuse(exc)
@@ -82,11 +89,13 @@ def get_surface(
 ) -> dict[str, Any]:
     """The shared system's spread over distance x velocity (the paper's Fig. 9).
 
-    Returns ``distance`` (n,) m, ``velocity`` (n,) m/s and ``spread`` (n, n) m with
-    ``spread[i][j]`` at ``distance[i]``, ``velocity[j]``.
+    Returns ``distance`` (m,) m, ``velocity`` (m,) m/s and ``spread`` (m, m) m with
+    ``spread[i][j]`` at ``distance[i]``, ``velocity[j]``; ``m = n`` unless the rule base
+    is so costly that fewer points keep the answer fast (``m >= 2``).
     """
     data = {k: v for k, v in loop.rules().items() if k != "overrides"}
     rb = RuleBase.from_dict(data)
+    n = surface_points(n, data)
     # numpy backend: the server process must not pay numba's JIT for a plot.
     model = SpreadModel(rb, backend="numpy")
     d = np.linspace(rb.distance.min, rb.distance.max, n)

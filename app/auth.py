@@ -1,0 +1,311 @@
+"""Who may talk to the console: a bearer token, a cookie, and request size limits.
+
+One pure-ASGI middleware (:class:`ConsoleGuard`) in front of every route, HTTP and
+WebSocket alike (the page, ``/static``, ``/api``, ``/docs``, the ``/viser`` proxy):
+
+* **Token** (when auth is on, see :func:`auth_enabled`): a request is let through
+  only with ``Authorization: Bearer <token>``, the session cookie, or a ``token``
+  query parameter. A good query token on a page load (a GET outside ``/api/``)
+  is answered with a 303 to the same URL without it and an ``HttpOnly;
+  SameSite=Strict`` cookie, so the token leaves the address bar and the page's
+  own same-origin ``fetch``/``WebSocket`` calls carry the cookie. Anything else
+  gets 401 before the route runs, so nothing changes.
+* **Host** (when auth is off, i.e. bound to loopback): the ``Host`` header must be
+  a loopback name, so a web page cannot reach the console by DNS rebinding.
+* **Origin**: a WebSocket or a state-changing request whose ``Origin`` header is
+  another origin is refused (403); no CORS headers are ever sent.
+* **Size**: request bodies over :data:`MAX_BODY_BYTES` get 413, also when sent
+  chunked without a ``Content-Length``.
+"""
+
+from __future__ import annotations
+
+import hmac
+import ipaddress
+import json
+import secrets
+from collections.abc import Awaitable, Callable, MutableMapping
+from http.cookies import CookieError, SimpleCookie
+from typing import Any
+from urllib.parse import parse_qsl, urlencode
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+MAX_BODY_BYTES = 256 * 1024
+"""Largest request body, bytes: a rule base with 9 overrides at the core limits is ~66 kB."""
+
+COOKIE_PREFIX = "fuzzyforce_token_"
+TOKEN_QUERY = "token"
+TOKEN_BYTES = 32
+"""Random bytes in a generated token (43 URL-safe characters)."""
+
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+_LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain"})
+
+
+def is_loopback(host: str) -> bool:
+    """True for ``localhost`` and loopback IP literals (``127.0.0.0/8``, ``::1``).
+
+    ``0.0.0.0``, ``::`` and the empty string bind every interface, so they are not.
+    """
+    name = host.strip().lower().strip("[]")
+    if name in _LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
+def auth_enabled(mode: str, host: str) -> bool:
+    """Whether a token is required: ``on``, ``off``, ``auto`` (on unless ``host`` is loopback)."""
+    if mode == "on":
+        return True
+    if mode == "off":
+        return False
+    return not is_loopback(host)
+
+
+def new_token() -> str:
+    """A fresh random URL-safe token (:data:`TOKEN_BYTES` bytes of entropy)."""
+    return secrets.token_urlsafe(TOKEN_BYTES)
+
+
+def cookie_name(port: int) -> str:
+    """The session cookie's name; per port because browsers share cookies across ports."""
+    return f"{COOKIE_PREFIX}{port}"
+
+
+def _header(scope: Scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", []):
+        if key.lower() == name:
+            return bytes(value).decode("latin-1")
+    return None
+
+
+def _host_only(host_header: str) -> str:
+    """``example:8000`` -> ``example``; ``[::1]:8000`` -> ``::1``."""
+    h = host_header.strip()
+    if h.startswith("["):
+        return h[1 : h.find("]")] if "]" in h else h
+    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+
+
+def _origin_matches(origin: str, host_header: str | None) -> bool:
+    # An Origin is scheme://host[:port]; same origin when its authority is the Host.
+    if host_header is None:
+        return False
+    authority = origin.split("://", 1)[-1].rstrip("/")
+    return authority.lower() == host_header.strip().lower()
+
+
+class ConsoleGuard:
+    """ASGI middleware: token, Host, Origin and body-size checks (see the module docstring).
+
+    Args:
+        app: the wrapped ASGI app.
+        token: the token to require; None: no token (loopback only; Host is checked).
+        max_body_bytes: the largest request body accepted.
+    """
+
+    def __init__(
+        self, app: ASGIApp, *, token: str | None, max_body_bytes: int = MAX_BODY_BYTES
+    ) -> None:
+        if token is not None and not token:
+            raise ValueError("token: must not be empty")
+        self.app = app
+        self.token = token
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        kind = scope["type"]
+        if kind not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        refusal = self._refusal(scope)
+        if refusal is not None:
+            status, reason = refusal
+            await _deny(scope, receive, send, status, reason)
+            return
+        query_token = self._query_token(scope)
+        if kind == "websocket":
+            await self.app(scope, receive, send)
+            return
+        method = scope.get("method", "GET")
+        path: str = scope.get("path", "")
+        if query_token and method == "GET" and not path.startswith("/api/"):
+            await self._redirect_with_cookie(scope, send)
+            return
+        if method not in _SAFE_METHODS:
+            bounded = await self._bounded_body(scope, receive, send)
+            if bounded is None:
+                return
+            receive = bounded
+        if query_token:
+            send = self._with_cookie(scope, send)
+        await self.app(scope, receive, send)
+
+    # ------------------------------------------------------------ checks
+
+    def _refusal(self, scope: Scope) -> tuple[int, str] | None:
+        host = _header(scope, b"host")
+        origin = _header(scope, b"origin")
+        cross_origin = origin is not None and not _origin_matches(origin, host)
+        unsafe = scope["type"] == "websocket" or scope.get("method") not in _SAFE_METHODS
+        if self.token is None:
+            if host is None or not is_loopback(_host_only(host)):
+                return 403, "Host: the console is bound to loopback; use a loopback name"
+        elif not self._authorised(scope):
+            return 401, "a valid token is required (Authorization: Bearer, or ?token= once)"
+        if cross_origin and unsafe:
+            return 403, "Origin: cross-origin requests are refused"
+        return None
+
+    def _authorised(self, scope: Scope) -> bool:
+        assert self.token is not None
+        given: list[str] = []
+        auth = _header(scope, b"authorization")
+        if auth is not None:
+            scheme, _, value = auth.partition(" ")
+            if scheme.lower() == "bearer":
+                given.append(value.strip())
+        cookie = _header(scope, b"cookie")
+        if cookie is not None:
+            jar: SimpleCookie = SimpleCookie()
+            try:
+                jar.load(cookie)
+            except CookieError:  # a malformed cookie header is just "no cookie"
+                jar = SimpleCookie()
+            morsel = jar.get(cookie_name(_server_port(scope)))
+            if morsel is not None:
+                given.append(morsel.value)
+        q = self._query_token(scope)
+        if q is not None:
+            given.append(q)
+        want = self.token.encode()
+        # Constant-time comparison: the time taken must not tell how much matched.
+        return any(hmac.compare_digest(g.encode("utf-8", "replace"), want) for g in given)
+
+    def _query_token(self, scope: Scope) -> str | None:
+        if self.token is None:
+            return None
+        raw = bytes(scope.get("query_string", b"")).decode("latin-1")
+        for key, value in parse_qsl(raw, keep_blank_values=True):
+            if key == TOKEN_QUERY and hmac.compare_digest(value.encode(), self.token.encode()):
+                return value
+        return None
+
+    # ------------------------------------------------------------ responses
+
+    def _cookie_header(self, scope: Scope) -> tuple[bytes, bytes]:
+        assert self.token is not None
+        secure = "; Secure" if scope.get("scheme") in ("https", "wss") else ""
+        value = (
+            f"{cookie_name(_server_port(scope))}={self.token}; Path=/; HttpOnly; "
+            f"SameSite=Strict{secure}"
+        )
+        return b"set-cookie", value.encode("latin-1")
+
+    async def _redirect_with_cookie(self, scope: Scope, send: Send) -> None:
+        raw = bytes(scope.get("query_string", b"")).decode("latin-1")
+        rest = [(k, v) for k, v in parse_qsl(raw, keep_blank_values=True) if k != TOKEN_QUERY]
+        location = scope.get("root_path", "") + scope.get("path", "/")
+        if rest:
+            location += "?" + urlencode(rest)
+        headers = [
+            (b"location", location.encode("latin-1")),
+            self._cookie_header(scope),
+            (b"cache-control", b"no-store"),
+            (b"referrer-policy", b"no-referrer"),
+            (b"content-length", b"0"),
+        ]
+        await send({"type": "http.response.start", "status": 303, "headers": headers})
+        await send({"type": "http.response.body", "body": b""})
+
+    def _with_cookie(self, scope: Scope, send: Send) -> Send:
+        cookie = self._cookie_header(scope)
+
+        async def wrapped(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = dict(message)
+                message["headers"] = [*message.get("headers", []), cookie]
+            await send(message)
+
+        return wrapped
+
+    async def _bounded_body(self, scope: Scope, receive: Receive, send: Send) -> Receive | None:
+        """Read the whole body (at most ``max_body_bytes``) and replay it; None after a 413."""
+        length = _header(scope, b"content-length")
+        if length is not None:
+            try:
+                declared = int(length)
+            except ValueError:
+                await _deny(scope, receive, send, 400, "Content-Length: not an integer")
+                return None
+            if declared > self.max_body_bytes:
+                await _deny(scope, receive, send, 413, self._too_large())
+                return None
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] != "http.request":
+                return None  # the client left before sending the whole body
+            body = bytes(message.get("body", b""))
+            size += len(body)
+            if size > self.max_body_bytes:
+                await _deny(scope, receive, send, 413, self._too_large())
+                return None
+            chunks.append(body)
+            if not message.get("more_body", False):
+                break
+        whole = b"".join(chunks)
+        sent = False
+
+        async def replay() -> Message:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": whole, "more_body": False}
+            return await receive()
+
+        return replay
+
+    def _too_large(self) -> str:
+        return f"body: larger than the limit of {self.max_body_bytes} bytes"
+
+
+def _server_port(scope: Scope) -> int:
+    server = scope.get("server")
+    if server and len(server) > 1 and server[1] is not None:
+        return int(server[1])
+    return 0
+
+
+async def _deny(scope: Scope, receive: Receive, send: Send, status: int, reason: str) -> None:
+    """Answer ``status`` with ``{"detail": reason}``; for a WebSocket, before accepting it."""
+    body = json.dumps({"detail": reason}).encode()
+    headers = [
+        (b"content-type", b"application/json"),
+        (b"content-length", str(len(body)).encode()),
+    ]
+    if status == 401:
+        headers.append((b"www-authenticate", b'Bearer realm="fuzzyforce"'))
+    if scope["type"] == "http":
+        await send({"type": "http.response.start", "status": status, "headers": headers})
+        await send({"type": "http.response.body", "body": body})
+        return
+    # WebSocket: wait for the handshake, then refuse it with an HTTP status when the
+    # server supports the denial-response extension (uvicorn does), else close (403).
+    message = await receive()
+    if message["type"] != "websocket.connect":
+        return
+    if "websocket.http.response" in scope.get("extensions", {}):
+        await send({"type": "websocket.http.response.start", "status": status, "headers": headers})
+        await send({"type": "websocket.http.response.body", "body": body})
+    else:
+        await send({"type": "websocket.close", "code": 1008, "reason": reason[:120]})
