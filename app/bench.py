@@ -154,11 +154,19 @@ def _loop(opts: BenchOptions) -> dict[str, Any]:
     return section_loop(opts)
 
 
-#: Named sections, run in this order.
+def _console(opts: BenchOptions) -> dict[str, Any]:
+    from app.bench_console import section_console
+
+    return section_console(opts)
+
+
+#: Named sections, run in this order. ``console`` starts ``fuzzyforce serve`` on
+#: loopback and measures the loop while a browser-like client and an API hammer run.
 SECTIONS: dict[str, Callable[[BenchOptions], dict[str, Any]]] = {
     "fuzzy": bench_fuzzy,
     "step": _step,
     "loop": _loop,
+    "console": _console,
 }
 
 
@@ -177,6 +185,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="run only this section (repeatable)",
     )
+    parser.add_argument(
+        "--soak-minutes",
+        type=float,
+        default=None,
+        metavar="N",
+        help="instead of the sections: soak the console for N minutes (10 is the standard "
+        "soak) and report memory growth and deadline misses",
+    )
 
 
 def _fmt(value: Any) -> str:
@@ -189,17 +205,30 @@ def _fmt(value: Any) -> str:
     return str(value)
 
 
+def _print(name: str, figures: dict[str, Any]) -> None:
+    print(f"[{name}]")
+    width = max((len(k) for k in figures), default=0)
+    for key, value in figures.items():
+        print(f"  {key:<{width}}  {_fmt(value)}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the selected sections; print a table; write JSON if asked. Returns 0."""
     opts = BenchOptions(quick=bool(args.quick))
     names = args.section or list(SECTIONS)
     results: dict[str, dict[str, Any]] = {}
+    if args.soak_minutes is not None:
+        if not args.soak_minutes > 0:
+            print("fuzzyforce bench: --soak-minutes must be > 0", file=sys.stderr)
+            return 2
+        from app.bench_console import soak_console
+
+        names = []
+        results["soak"] = soak_console(minutes=float(args.soak_minutes))
+        _print("soak", results["soak"])
     for name in names:
         results[name] = SECTIONS[name](opts)
-        print(f"[{name}]")
-        width = max(len(k) for k in results[name])
-        for key, value in results[name].items():
-            print(f"  {key:<{width}}  {_fmt(value)}")
+        _print(name, results[name])
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     return 0

@@ -5,7 +5,7 @@
   1,000 obstacles, every step a full collision query (``requery_m = 0``): near
   obstacles plus far ones (the broad phase's job), and dense ones (see its docstring).
 * :func:`bench_loop`: the 1 kHz deadline-scheduled loop on the wall clock, with the
-  controller and simulated devices in its own process (:class:`app.runner.LoopProcess`).
+  console's own loop in its own process (:class:`app.loop_process.LoopProcess`).
 
 Both return JSON-ready dicts (the shapes in the issue).
 """
@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from app.assemble import Settings, assemble
-from app.runner import LoopProcess
+from app.loop_process import LoopProcess as ConsoleLoop
+from app.settings import Settings as ConsoleSettings
 from core.geometry import Obstacle, Scene, random_scene
 from core.step import Controller
 
@@ -158,16 +159,42 @@ def _ratio(figures: dict[str, Any]) -> float | None:
     return round(figures["1000"]["p50_us"] / t10, 2) if t10 else None
 
 
-def bench_loop(duration_s: float = 10.0, rate_hz: float = 1000.0) -> dict[str, Any]:
-    """The ``loop`` section: a wall-clock 1 kHz loop in its own process for ``duration_s``."""
-    proc = LoopProcess({}, duration_s=duration_s, rate_hz=rate_hz)
+def bench_loop(duration_s: float = 10.0) -> dict[str, Any]:
+    """The ``loop`` section: the console's own 1 kHz loop, in its own process, for ``duration_s``.
+
+    This is the product loop (:class:`app.loop_process.LoopProcess`: the embedded
+    default scene, simulated devices, the demo hand, every safety layer), with no
+    web server attached; ``fuzzyforce bench --section console`` measures it while a
+    browser-like client and an API hammer run.
+    """
+    settings = ConsoleSettings(viser=False)
+    proc = ConsoleLoop(settings.loop_options())
+    proc.start()
     try:
-        msg = proc.wait_stats(timeout_s=duration_s + 60.0)
+        first = proc.snapshot()["loop"]
+        t0 = time.monotonic()
+        time.sleep(duration_s)
+        snap = proc.snapshot()
+        elapsed = time.monotonic() - t0
     finally:
-        proc.close()
-    loop: dict[str, Any] = dict(msg["loop"])
-    loop["process"] = "own (spawn), controller + simulated devices, lissajous hand"
-    return loop
+        proc.stop()
+    last = snap["loop"]
+    ticks = int(last["ticks"]) - int(first["ticks"])
+    return {
+        "target_hz": float(settings.loop_hz),
+        "rate_hz": round(ticks / elapsed, 1),
+        "jitter_p99_us": last["lateness_us_p99"],
+        "jitter_p50_us": last["lateness_us_p50"],
+        "deadline_misses": int(last["late_1ms_ticks"]) - int(first["late_1ms_ticks"]),
+        "late_1ms_pct": round(
+            100.0 * (int(last["late_1ms_ticks"]) - int(first["late_1ms_ticks"])) / max(ticks, 1), 3
+        ),
+        "ticks": ticks,
+        "step_us_p50": round(float(last["step_us_p50"]), 1),
+        "step_us_p99": round(float(last["step_us_p99"]), 1),
+        "status": snap["status"],
+        "process": "the console's loop process (spawn), simulated devices, demo hand, no server",
+    }
 
 
 def bench_sections(loop_s: float = 10.0) -> dict[str, Any]:

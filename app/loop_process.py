@@ -37,7 +37,7 @@ import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,7 +50,7 @@ from app.safety_loop import (
     Watchdogs,
     log,
 )
-from core.fuzzy import RuleBaseError, SpreadSystems
+from core.fuzzy import Backend, RuleBaseError, SpreadSystems
 from core.safety import ArmGuard, ArmGuardConfig, ForceShaper, ShaperConfig, stiffness_for_rate
 from drivers.base import ArmDevice, HapticDevice, HapticReading, LinkState
 
@@ -64,10 +64,12 @@ METHODS = ("dynamic", "static")
 # bounds unless marked open). The step config's own fields keep their names.
 PARAM_RANGES: dict[str, tuple[float, float, bool, bool]] = {
     # name: (lo, hi, lo_open, hi_open)
-    "delta_f": (0.0, 1.0, True, True),
+    # delta_f and force_floor enter ln(1/x) (eq. 2's threshold, the force range): a
+    # floor of 1e-6 keeps both finite and the proximity query's reach bounded.
+    "delta_f": (1e-6, 1.0, False, True),
     "gain": (0.0, 100.0, False, False),
     "weight_floor_mps": (0.0, 10.0, True, False),
-    "force_floor": (0.0, 1.0, False, True),
+    "force_floor": (1e-6, 1.0, False, True),
     "newtons_per_unit": (0.0, 50.0, False, False),
     "force_limit_n": (0.0, 8.9, False, False),
     "static_sigma_m": (0.0, 1.0, True, False),
@@ -90,8 +92,11 @@ class LoopUnavailableError(RuntimeError):
 # ------------------------------------------------------------------ validation
 
 
-def validate_rules(data: Any) -> SpreadSystems:
+def validate_rules(data: Any, backend: Backend = "auto") -> SpreadSystems:
     """Validate a rule base JSON form (optionally with ``overrides``) and compile it.
+
+    The parent process validates with ``backend="numpy"``: it only needs the checks,
+    and compiling the numba kernel there would cost seconds on the first edit.
 
     Raises:
         CommandError: with the JSON path of the first problem.
@@ -99,7 +104,7 @@ def validate_rules(data: Any) -> SpreadSystems:
     if not isinstance(data, Mapping):
         raise CommandError("rules", f"must be a JSON object, got {type(data).__name__}")
     try:
-        return SpreadSystems.from_dict(data)
+        return SpreadSystems.from_dict(data, backend=backend)
     except RuleBaseError as exc:
         raise CommandError("rules", str(exc)) from None
 
@@ -190,26 +195,54 @@ def _arm_period_s(arm: Any) -> float:
 
 @dataclass
 class _LoopStats:
-    """Timing of the last ~second of ticks (ring buffers), wall clock."""
+    """Timing of the loop, wall clock.
+
+    Rate and step time come from ring buffers over the last ~second of ticks; the
+    lateness (how late each tick started after its deadline) is kept for the whole
+    run in a histogram of 10 µs bins, so that its percentiles cover a long bench.
+    """
 
     window: int
     step_s: FloatArray
     tick_t_s: FloatArray
+    late_hist: NDArray[np.int64]
     count: int = 0
     deadline_misses: int = 0
+    late_1ms: int = 0
+
+    LATE_BIN_US: ClassVar[float] = 10.0
 
     @staticmethod
     def create(window: int) -> _LoopStats:
-        return _LoopStats(window, np.zeros(window), np.zeros(window))
+        # Bins of 10 µs up to 20 ms; the last bin holds everything later.
+        return _LoopStats(window, np.zeros(window), np.zeros(window), np.zeros(2001, np.int64))
 
-    def add(self, t_s: float, step_s: float) -> None:
+    def add(self, t_s: float, step_s: float, late_s: float = 0.0) -> None:
         i = self.count % self.window
         self.step_s[i] = step_s
         self.tick_t_s[i] = t_s
         self.count += 1
+        late_us = late_s * 1e6
+        self.late_hist[min(int(late_us / self.LATE_BIN_US), self.late_hist.size - 1)] += 1
+        if late_us > 1000.0:
+            self.late_1ms += 1
+
+    def lateness_us(self, q: float) -> float:
+        """The q-quantile (0..1) of tick lateness over the run, µs (upper bin edge)."""
+        total = int(self.late_hist.sum())
+        if total == 0:
+            return 0.0
+        k = int(np.searchsorted(np.cumsum(self.late_hist), q * total))
+        return float((k + 1) * self.LATE_BIN_US)
 
     def summary(self) -> dict[str, float | int]:
         n = min(self.count, self.window)
+        late = {
+            "lateness_us_p50": self.lateness_us(0.50),
+            "lateness_us_p99": self.lateness_us(0.99),
+            "late_1ms_ticks": self.late_1ms,
+            "late_1ms_pct": 100.0 * self.late_1ms / self.count if self.count else 0.0,
+        }
         if n < 2:
             return {
                 "rate_hz": 0.0,
@@ -217,6 +250,7 @@ class _LoopStats:
                 "step_us_p99": 0.0,
                 "deadline_misses": self.deadline_misses,
                 "ticks": self.count,
+                **late,
             }
         steps = self.step_s[:n] if self.count < self.window else self.step_s
         ts = self.tick_t_s[:n] if self.count < self.window else self.tick_t_s
@@ -228,6 +262,7 @@ class _LoopStats:
             "step_us_p99": float(p99),
             "deadline_misses": self.deadline_misses,
             "ticks": self.count,
+            **late,
         }
 
 
@@ -572,9 +607,9 @@ class Engine:
         except Exception as exc:
             self.trip(self.watch.arm_failed(exc))
 
-    def after_tick(self, start_s: float, work_s: float) -> None:
+    def after_tick(self, start_s: float, work_s: float, late_s: float = 0.0) -> None:
         """Timing of a tick just run (the scheduler calls this): statistics and overruns."""
-        self.stats.add(start_s, work_s)
+        self.stats.add(start_s, work_s, late_s)
         reason = self.watch.end_tick(work_s)
         if reason:
             self.trip(reason)
@@ -903,7 +938,7 @@ class LoopProcess:
 
     def set_rules(self, data: Mapping[str, Any]) -> dict[str, Any]:
         """Validate here, then in the child; returns the new rule base (JSON form)."""
-        validate_rules(data)
+        validate_rules(data, backend="numpy")
         self.command("set_rules", dict(data))
         return self.rules()
 

@@ -87,7 +87,7 @@ class TickTarget(Protocol):
 
     def tick(self, now_s: float, dt_s: float) -> None: ...
 
-    def after_tick(self, start_s: float, work_s: float) -> None: ...
+    def after_tick(self, start_s: float, work_s: float, late_s: float) -> None: ...
 
     def missed_deadline(self) -> None: ...
 
@@ -112,12 +112,17 @@ class TickScheduler:
         self._prev_s: float | None = None
 
     def run_tick(self, target: TickTarget) -> None:
-        """Run one tick, then wait for the next deadline."""
+        """Run one tick, then wait for the next deadline.
+
+        The target learns each tick's work time and how late it started after its
+        deadline (its lateness: the loop's jitter).
+        """
         start = self.clock.now()
+        late = max(0.0, start - self.deadline_s)
         dt = self.period_s if self._prev_s is None else start - self._prev_s
         target.tick(start, dt)
         end = self.clock.now()
-        target.after_tick(start, end - start)
+        target.after_tick(start, end - start, late)
         self._prev_s = start
         self.deadline_s += self.period_s
         slack = self.deadline_s - self.clock.now()

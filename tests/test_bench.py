@@ -15,7 +15,7 @@ def test_bench_quick_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[s
     parser = argparse.ArgumentParser()
     bench.configure(parser)
     out = tmp_path / "bench.json"
-    assert bench.run(parser.parse_args(["--quick", "--json", str(out)])) == 0
+    assert bench.run(parser.parse_args(["--quick", "--section", "fuzzy", "--json", str(out)])) == 0
     fig = json.loads(out.read_text())["fuzzy"]
     for key in (
         "batch9_us",
@@ -31,4 +31,4 @@ def test_bench_quick_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert fig["speedup"] == pytest.approx(fig["skfuzzy_batch9_us"] / fig["batch9_us"])
     assert fig["speedup"] > 1.0  # a benchmark, not a timed test: only the ordering is asserted
     assert "batch9_us" in capsys.readouterr().out
-    assert set(bench.SECTIONS) >= {"fuzzy"}
+    assert set(bench.SECTIONS) >= {"fuzzy", "step", "loop", "console"}

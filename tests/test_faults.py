@@ -223,3 +223,43 @@ def test_fault_wrappers_refuse_unknown_faults() -> None:
     with pytest.raises(FaultSpecError, match="delay_s"):
         rig_h.inject("delay", -1.0)
     assert rig_h.fault == "none"
+
+
+def test_scheduler_reports_lateness_and_the_loop_stats_keep_it() -> None:
+    from app.loop_process import _LoopStats
+
+    class Target:
+        def __init__(self, clock: SimClock) -> None:
+            self.clock = clock
+            self.late: list[float] = []
+            self.n = 0
+
+        def tick(self, now_s: float, dt_s: float) -> None:
+            self.n += 1
+            # Every 10th tick overruns by 1.5 periods; the next one starts late.
+            self.clock.sleep(1.5e-3 if self.n % 10 == 0 else 1e-4)
+
+        def after_tick(self, start_s: float, work_s: float, late_s: float) -> None:
+            self.late.append(late_s)
+
+        def missed_deadline(self) -> None:
+            pass
+
+    clock = SimClock()
+    target = Target(clock)
+    sched = TickScheduler(clock, 1e-3)
+    for _ in range(100):
+        sched.run_tick(target)
+    assert target.late[0] == 0.0
+    late = np.array(target.late)
+    assert np.all(late >= 0.0)
+    assert np.isclose(late.max(), 0.5e-3)  # 1.5 ms of work in a 1 ms period: 0.5 ms late
+    assert np.count_nonzero(late > 1e-9) == 9
+    stats = _LoopStats.create(1000)
+    for i, x in enumerate(late):
+        stats.add(i * 1e-3, 1e-4, float(x))
+    stats.add(0.2, 1e-4, 2e-3)  # one tick 2 ms late
+    s = stats.summary()
+    assert s["late_1ms_ticks"] == 1
+    assert s["lateness_us_p50"] == 10.0  # the first 10 µs bin
+    assert 500.0 <= s["lateness_us_p99"] <= 520.0

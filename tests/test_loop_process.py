@@ -210,3 +210,13 @@ def test_an_unreachable_brick_fails_start_with_the_reason() -> None:
     lp = LoopProcess(Settings(viser=False, arm="socket:127.0.0.1:1").loop_options())
     with pytest.raises(LoopUnavailableError, match="control loop failed to start"):
         lp.start(timeout_s=30.0)
+
+
+@pytest.mark.parametrize("name", ["delta_f", "force_floor"])
+@pytest.mark.parametrize("value", [0.0, 5e-324, 1e-7])
+def test_log_threshold_params_refuse_values_that_would_overflow(name: str, value: float) -> None:
+    # Both enter ln(1/x); 0 or a denormal would make the threshold and the query reach
+    # infinite and fault the loop (found by the API fuzz).
+    with pytest.raises(CommandError, match=name):
+        validate_params({name: value})
+    assert validate_params({name: 1e-6}) == {name: 1e-6}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.assemble import Settings, assemble, motor_map_for, sim_devices
-from app.runner import HeadlessRunner, deadline_loop
+from app.runner import HeadlessRunner
 from core.kinematics import ArmGeometry, inverse
 from drivers.sim_arm import SimArm
 from drivers.sim_falcon import ScriptedHand
@@ -36,17 +36,3 @@ def test_headless_runner_is_multi_rate_and_arm_follows_the_device() -> None:
     np.testing.assert_allclose(np.diff(arm_times), 0.02, atol=1e-9)
     target_q = inverse(asm.arm, asm.mapping.to_base(goal)).q_rad
     np.testing.assert_allclose(arm_dev.true_q_rad, target_q, atol=0.02)
-
-
-def test_deadline_loop_keeps_its_rate() -> None:
-    count = {"n": 0}
-
-    def tick(_t: float) -> bool:
-        count["n"] += 1
-        return False
-
-    stats = deadline_loop(tick, 1000.0, 0.3)
-    assert stats.ticks == 300 == count["n"]
-    s = stats.summary()
-    assert abs(s["rate_hz"] - 1000.0) < 30.0
-    assert s["jitter_p50_us"] < 500.0

@@ -81,10 +81,10 @@ class ParamsIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    delta_f: float | None = Field(None, description="eq. 2 force threshold δF, in (0, 1)")
+    delta_f: float | None = Field(None, description="eq. 2 force threshold δF, in [1e-6, 1)")
     gain: float | None = Field(None, description="force gain, in [0, 100]")
     weight_floor_mps: float | None = Field(None, description="eq. 6 weight floor, m/s")
-    force_floor: float | None = Field(None, description="overlap floor, in [0, 1)")
+    force_floor: float | None = Field(None, description="overlap floor, in [1e-6, 1)")
     newtons_per_unit: float | None = Field(None, description="N per unit aggregated force")
     force_limit_n: float | None = Field(None, description="device force limit, N, <= 8.9")
     static_sigma_m: float | None = Field(None, description="static method's spread, m")
