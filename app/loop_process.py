@@ -656,7 +656,13 @@ def _snapshot(e: Engine) -> dict[str, Any]:
     for dev in (e.haptic, e.arm):
         info = dev.info
         devices.append(
-            {"name": info.name, "kind": info.kind, "state": str(info.state), "detail": info.detail}
+            {
+                "name": info.name,
+                "kind": info.kind,
+                "state": str(info.state),
+                "detail": info.detail,
+                "rates_hz": {k: float(v) for k, v in info.rates_hz.items()},
+            }
         )
     return {
         "t_s": e.t_s,

@@ -33,9 +33,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene", metavar="FILE", help="scene file or built-in name (corridor)")
     parser.add_argument("--rules", metavar="FILE", type=Path, help="rule base .json or .fis")
     parser.add_argument("--method", choices=("dynamic", "static"), help="spread method")
-    parser.add_argument("--falcon", choices=("sim", "usb"), help="haptic device (sim)")
     parser.add_argument(
-        "--falcon-firmware", type=Path, metavar="FILE", help="Falcon firmware image (usb)"
+        "--falcon",
+        nargs="?",
+        const="usb",
+        choices=("sim", "usb"),
+        help="use the real Falcon over USB (--falcon alone), or sim (the default)",
+    )
+    parser.add_argument(
+        "--firmware",
+        "--falcon-firmware",
+        dest="falcon_firmware",
+        type=Path,
+        metavar="FILE",
+        help="Novint's Falcon firmware image, loaded when the Falcon is not yet running it",
     )
     parser.add_argument(
         "--nxt",

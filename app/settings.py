@@ -120,8 +120,14 @@ class Settings(BaseSettings):
         config_file: the config file these settings were read from, if any.
     """
 
+    # An empty variable counts as unset (compose passes FUZZYFORCE_TOKEN="" when the
+    # user gave none).
     model_config = SettingsConfigDict(
-        env_prefix=ENV_PREFIX, extra="forbid", validate_default=True, frozen=True
+        env_prefix=ENV_PREFIX,
+        extra="forbid",
+        validate_default=True,
+        frozen=True,
+        env_ignore_empty=True,
     )
 
     host: str = "127.0.0.1"

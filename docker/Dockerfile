@@ -29,6 +29,7 @@ WORKDIR /home/fuzzyforce
 # one port is all a browser needs; viser itself listens on 8080 inside.
 EXPOSE 8000
 
-# The console has no authentication yet: publish the port on the host's
-# loopback only (compose.yaml does).
+# Bound to 0.0.0.0 the console requires a token for every request: it prints
+# `token: <token>` at start (docker logs), or takes FUZZYFORCE_TOKEN. Open
+# http://HOST:8000/?token=<token> once; the browser then keeps a cookie.
 CMD ["fuzzyforce", "serve", "--host", "0.0.0.0", "--port", "8000", "--viser-port", "8080"]

@@ -7,8 +7,9 @@ services:
     image: fuzzyforce:latest
     ports:
       - "127.0.0.1:8000:8000"
-    # Published on the host's loopback only: the console has no authentication
-    # yet, so do not publish it on other interfaces.
+    environment:
+      # Leave unset to have a token generated and printed at start (docker logs).
+      FUZZYFORCE_TOKEN: "${FUZZYFORCE_TOKEN:-}"
     restart: unless-stopped
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/info', timeout=2)"]

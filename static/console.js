@@ -106,8 +106,19 @@ function updateTelemetry(s) {
     lastPlotDraw = now;
   }
   $("devices").innerHTML = s.devices
-    .map((d) => `<span class="dev ${d.state}" title="${d.detail}">${d.name}: ${d.state}</span>`)
+    .map((d) => {
+      const rates = Object.entries(d.rates_hz || {})
+        .map(([k, v]) => `${k} ${Number(v).toFixed(0)} Hz`)
+        .join(", ");
+      const text = `${d.name}: ${d.state}` + (rates ? ` (${rates})` : "");
+      return `<span class="dev ${escapeHtml(d.state)}" title="${escapeHtml(d.detail)}">${escapeHtml(text)}</span>`;
+    })
     .join("");
+}
+
+/** Device names and details come from drivers (a brick's name, say): never trust them as HTML. */
+function escapeHtml(text) {
+  return String(text ?? "").replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
 }
 
 function setStatus(status, fault) {

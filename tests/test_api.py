@@ -271,7 +271,7 @@ def test_params_change_and_refusal(client: httpx.Client) -> None:
 
 
 def test_estop_zeroes_the_force_until_reset(client: httpx.Client) -> None:
-    assert client.post("/api/estop").json() == {"status": "estopped"}
+    assert client.post("/api/estop").json() == {"status": "estopped", "fault": "", "refused": ""}
     s = wait_state(client, lambda s: s["status"] == "estopped")
     time.sleep(0.05)
     s = client.get("/api/state").json()
@@ -280,7 +280,7 @@ def test_estop_zeroes_the_force_until_reset(client: httpx.Client) -> None:
     # Edits are still possible while stopped, and do not leave the stop.
     assert client.put("/api/params", json={"gain": 1.0}).status_code == 200
     assert client.get("/api/state").json()["status"] == "estopped"
-    assert client.post("/api/reset").json() == {"status": "running"}
+    assert client.post("/api/reset").json() == {"status": "running", "fault": "", "refused": ""}
     assert client.get("/api/state").json()["status"] == "running"
 
 

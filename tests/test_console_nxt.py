@@ -117,6 +117,9 @@ def test_console_drives_the_simulated_brick_through_nxt_python(brick_port: int) 
         moved = max(abs(a - b) for a, b in zip(later["q_measured"], q0, strict=True))
         assert moved > 0.01, (q0, later["q_measured"])
         assert later["loop"]["rate_hz"] > 100.0
+        # The console shows each device's measured rate: the NXT driver's servo loop.
+        later_arm = next(d for d in later["devices"] if d["kind"] == "arm")
+        assert later_arm["rates_hz"].get("servo", 0.0) > 10.0, later_arm
     finally:
         out = _stop(serve)
     assert serve.returncode == 0, out

@@ -491,3 +491,14 @@ def test_serve_prints_the_token_on_its_own_line_and_it_works() -> None:
         if proc.stdout is not None:
             proc.stdout.close()
     assert proc.returncode == 0
+
+
+def test_an_empty_token_variable_counts_as_unset(monkeypatch: pytest.MonkeyPatch) -> None:
+    # docker/compose.yaml passes FUZZYFORCE_TOKEN="" when the user sets none.
+    from app.settings import Settings
+
+    monkeypatch.setenv("FUZZYFORCE_TOKEN", "")
+    assert Settings(host="0.0.0.0").token is None
+    monkeypatch.setenv("FUZZYFORCE_TOKEN", "short")
+    with pytest.raises(ValueError, match="token"):
+        Settings(host="0.0.0.0")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter
 
 from app.api.deps import LoopDep
@@ -19,14 +21,26 @@ def estop(loop: LoopDep) -> StatusOut:
         out = loop.estop()
     except LoopUnavailableError as exc:
         unavailable(exc)
-    return StatusOut(status=out["status"])
+    return _status(out)
 
 
 @router.post("/reset", response_model=StatusOut)
 def reset(loop: LoopDep) -> StatusOut:
-    """Leave the emergency stop (or a fault) and resume from the measured arm pose."""
+    """Leave the emergency stop (or a fault) and resume from the measured arm pose.
+
+    A fault whose cause is still present is not cleared: the answer says
+    ``faulted`` with the fault and why the reset was refused.
+    """
     try:
         out = loop.reset()
     except LoopUnavailableError as exc:
         unavailable(exc)
-    return StatusOut(status=out["status"])
+    return _status(out)
+
+
+def _status(out: dict[str, Any]) -> StatusOut:
+    return StatusOut(
+        status=out["status"],
+        fault=str(out.get("fault") or ""),
+        refused=str(out.get("refused") or ""),
+    )

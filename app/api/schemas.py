@@ -44,6 +44,9 @@ class DeviceOut(BaseModel):
     kind: str
     state: str
     detail: str = ""
+    rates_hz: dict[str, float] = Field(
+        default_factory=dict, description="measured rates, e.g. exchange or servo, Hz"
+    )
 
 
 class StateOut(BaseModel):
@@ -62,6 +65,14 @@ class StateOut(BaseModel):
     device_position: list[float] = Field(description="(3,) grip position, m, device frame")
     devices: list[DeviceOut]
     t_s: float
+    fault_t_s: float | None = Field(None, description="loop time of the latest fault, s")
+    fault_log: list[dict[str, Any]] = Field(
+        default_factory=list, description="recent faults, newest last, with their reasons"
+    )
+    safety: dict[str, Any] = Field(
+        default_factory=dict,
+        description="watchdog and force-shaping state: overruns, reading ages, fade, k_max",
+    )
 
 
 class MethodIn(BaseModel):
@@ -105,3 +116,5 @@ class ParamsOut(BaseModel):
 
 class StatusOut(BaseModel):
     status: Literal["running", "estopped", "faulted"]
+    fault: str = Field("", description="why the loop is faulted, if it is")
+    refused: str = Field("", description="why a reset was refused (its cause is still present)")
