@@ -11,22 +11,18 @@ must be Table I (the original) or one of those.
 from __future__ import annotations
 
 import json
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
 import schemathesis
-import uvicorn
 from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
+from live import ServerThread, free_port
 from pydantic import SecretStr
 from schemathesis import GenerationMode
 
-from app.server import create_app
 from app.settings import Settings
 from core.fuzzy import RuleBase
 
@@ -42,28 +38,13 @@ ACCEPTED_RULES: list[dict[str, Any]] = []
 STATUS_COUNTS: dict[int, int] = {}
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
 def base_url() -> Iterator[str]:
     port = free_port()
     settings_ = Settings(
         port=port, viser=False, scene="corridor", auth="on", token=SecretStr(TOKEN)
     )
-    config = uvicorn.Config(create_app(settings_), host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 90.0
-    while not server.started:
-        if not thread.is_alive() or time.monotonic() > deadline:
-            raise RuntimeError("server did not start")
-        time.sleep(0.05)
+    srv = ServerThread(settings_).start()
     url = f"http://127.0.0.1:{port}"
     # The first rule edit pays numba's JIT in the server process; not part of the fuzz.
     r = httpx.post(url + "/api/rules/reset", headers=BEARER, timeout=120.0)
@@ -71,8 +52,7 @@ def base_url() -> Iterator[str]:
     try:
         yield url
     finally:
-        server.should_exit = True
-        thread.join(15.0)
+        srv.stop()
 
 
 def operations(base_url: str) -> list[Any]:

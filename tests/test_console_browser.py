@@ -10,8 +10,6 @@ a refused edit shows a message and changes nothing. The screenshot is kept in
 from __future__ import annotations
 
 import shutil
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,9 +18,8 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
+from live import ServerThread, free_port
 
-from app.server import create_app
 from app.settings import Settings
 from core.fuzzy import RuleBase, SpreadModel
 
@@ -48,29 +45,11 @@ pytestmark = [
 playwright_sync = pytest.importorskip("playwright.sync_api")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @pytest.fixture(scope="module")
 def base_url() -> Iterator[str]:
     settings = Settings(port=free_port(), viser_port=free_port(), scene="corridor")
-    config = uvicorn.Config(
-        create_app(settings), host="127.0.0.1", port=settings.port, log_level="warning"
-    )
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 90.0
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{settings.port}"
-    server.should_exit = True
-    thread.join(15.0)
+    with ServerThread(settings) as srv:
+        yield srv.url
 
 
 def spreads_match(snapshot: dict[str, Any], rules: dict[str, Any]) -> bool:
@@ -166,22 +145,13 @@ def test_console_edits_reach_the_loop(base_url: str) -> None:
     api.close()
 
 
-def _start(port: int) -> tuple[uvicorn.Server, threading.Thread]:
-    settings = Settings(port=port, viser=False, scene="demo")
-    config = uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 90.0
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "server did not start"
-        time.sleep(0.05)
-    return server, thread
+def _start(port: int) -> ServerThread:
+    return ServerThread(Settings(port=port, viser=False, scene="demo")).start()
 
 
 def test_pages_share_one_state_and_reconnect_after_a_restart() -> None:
     port = free_port()
-    server, thread = _start(port)
+    srv = _start(port)
     url = f"http://127.0.0.1:{port}/"
     cell = 'select[data-d="high"][data-v="high"]'
     try:
@@ -204,14 +174,13 @@ def test_pages_share_one_state_and_reconnect_after_a_restart() -> None:
                     "document.getElementById('method-static').checked", timeout=30_000
                 )
             # The server goes away: the pages say so, then reconnect by themselves.
-            server.should_exit = True
-            thread.join(15.0)
+            srv.stop()
             for page in pages:
                 page.wait_for_function(
                     "document.getElementById('status').dataset.status === 'offline'",
                     timeout=30_000,
                 )
-            server, thread = _start(port)
+            srv = _start(port)
             for page in pages:
                 page.wait_for_function(
                     "document.getElementById('status').dataset.status === 'running'",
@@ -223,5 +192,4 @@ def test_pages_share_one_state_and_reconnect_after_a_restart() -> None:
                 )
             browser.close()
     finally:
-        server.should_exit = True
-        thread.join(15.0)
+        srv.stop()

@@ -20,17 +20,11 @@ from typing import Any
 
 import httpx
 import pytest
+from live import free_port
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def _start(*args: str) -> subprocess.Popen[bytes]:
@@ -60,7 +54,7 @@ def _stop(proc: subprocess.Popen[bytes]) -> str:
 
 @pytest.fixture
 def brick_port() -> Iterator[int]:
-    port = _free_port()
+    port = free_port()
     proc = _start("sim-brick", "--host", "127.0.0.1", "--port", str(port))
     deadline = time.monotonic() + 30.0
     while True:
@@ -92,13 +86,13 @@ def _state(base: str, timeout_s: float = 60.0) -> dict[str, Any]:
 
 
 def test_console_drives_the_simulated_brick_through_nxt_python(brick_port: int) -> None:
-    port = _free_port()
+    port = free_port()
     serve = _start(
         "serve",
         "--port",
         str(port),
         "--viser-port",
-        str(_free_port()),
+        str(free_port()),
         "--no-viser",
         "--nxt",
         f"socket:127.0.0.1:{brick_port}",

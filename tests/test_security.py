@@ -15,19 +15,17 @@ import asyncio
 import copy
 import json
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 import viser
 from fastapi import FastAPI
+from live import ServerThread, free_port
 from pydantic import SecretStr, ValidationError
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
@@ -44,36 +42,6 @@ pytestmark = pytest.mark.server
 
 TOKEN = "test-token-0123456789abcdef"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-class ServerThread:
-    def __init__(self, settings: Settings) -> None:
-        self.port = settings.port
-        config = uvicorn.Config(
-            create_app(settings), host="127.0.0.1", port=self.port, log_level="warning"
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-
-    def __enter__(self) -> ServerThread:
-        self.thread.start()
-        deadline = time.monotonic() + 90.0
-        while not self.server.started:
-            if not self.thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError("server did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(15.0)
 
 
 def var(lo: float, hi: float, n_terms: int, points: int) -> dict[str, Any]:
@@ -218,7 +186,11 @@ def test_wrong_tokens_in_every_place_are_refused(anon: httpx.Client, base_url: s
     # A good token in another port's cookie is not this console's cookie.
     other = {"Cookie": f"{cookie_name(port + 1)}={TOKEN}"}
     assert anon.get("/api/state", headers=other).status_code == 401
-    assert anon.get("/api/state", headers={"Cookie": "garbage;;=\x7f"}).status_code == 401
+    assert anon.get("/api/state", headers={"Cookie": "garbage;;=zz; =; ;"}).status_code == 401
+    # A control character in the header: uvicorn's httptools parser (uvicorn[standard])
+    # refuses the request with 400 before the app; h11 passes it on and the guard says
+    # 401. Refused either way.
+    assert anon.get("/api/state", headers={"Cookie": "garbage;;=\x7f"}).status_code in (400, 401)
 
 
 @pytest.mark.parametrize("path", ["/api/state/ws?hz=20", "/viser", "/viser/"])
