@@ -38,14 +38,6 @@ def _check(name: str, value: float, ok: bool, what: str) -> None:
         raise SafetyConfigError(f"{name}: must be finite and {what}, got {value!r}")
 
 
-def _norm(v: FloatArray) -> float:
-    """Euclidean length without overflow for huge finite entries (scaled by the largest)."""
-    m = float(np.abs(v).max()) if v.size else 0.0
-    if m == 0.0 or not math.isfinite(m):
-        return m
-    return m * float(np.linalg.norm(v / m))
-
-
 def stiffness_for_rate(
     rate_hz: float, k_at_1khz_n_per_m: float = FALCON_K_MAX_1KHZ_N_PER_M
 ) -> float:
@@ -187,43 +179,54 @@ class ForceShaper:
         Returns:
             The :class:`ShapedForce`; its ``force_n`` is also kept as the previous output.
         """
+        # Plain float arithmetic on the three components: this runs every haptic tick,
+        # and numpy's per-call overhead on 3-vectors was most of its cost.
         cfg = self.config
         dt = dt_s if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
         target = np.asarray(force_n, dtype=np.float64).reshape(-1)
         p = np.asarray(p_in_device, dtype=np.float64).reshape(-1)
-        nonfinite = not (
-            target.shape == (3,)
-            and p.shape == (3,)
-            and bool(np.isfinite(target).all())
-            and bool(np.isfinite(p).all())
-        )
+        tx = ty = tz = 0.0
+        nonfinite = True
+        if target.shape == (3,) and p.shape == (3,):
+            tx, ty, tz = float(target[0]), float(target[1]), float(target[2])
+            px, py, pz = float(p[0]), float(p[1]), float(p[2])
+            nonfinite = not all(map(math.isfinite, (tx, ty, tz, px, py, pz)))
         if nonfinite:
-            target = np.zeros(3)
-        norm = _norm(target)
+            tx = ty = tz = 0.0
+        norm = math.hypot(tx, ty, tz)
         clamped = norm > cfg.limit_n
         if clamped:
-            target = target * (cfg.limit_n / norm) if norm > 0.0 else np.zeros(3)
+            k = cfg.limit_n / norm if norm > 0.0 else 0.0
+            tx, ty, tz = tx * k, ty * k, tz * k
 
         self._since_reset_s += dt
         fade = self.fade
-        target = target * fade
+        tx, ty, tz = tx * fade, ty * fade, tz * fade
 
-        moved_m = 0.0 if nonfinite or self._prev_p_m is None else _norm(p - self._prev_p_m)
+        prev = self._prev_force_n
+        fx, fy, fz = float(prev[0]), float(prev[1]), float(prev[2])
+        if nonfinite or self._prev_p_m is None:
+            moved_m = 0.0
+        else:
+            q = self._prev_p_m
+            moved_m = math.hypot(px - float(q[0]), py - float(q[1]), pz - float(q[2]))
         allowed_n = min(cfg.slew_n_per_s * dt, cfg.k_max_n_per_m * moved_m + cfg.drift_n_per_s * dt)
-        change = target - self._prev_force_n
-        size = _norm(change)
+        cx, cy, cz = tx - fx, ty - fy, tz - fz
+        size = math.hypot(cx, cy, cz)
         limited = size > allowed_n
         if limited:
-            change = change * (allowed_n / size)
-        out = self._prev_force_n + change
-        out_norm = _norm(out)
+            k = allowed_n / size
+            cx, cy, cz = cx * k, cy * k, cz * k
+        ox, oy, oz = fx + cx, fy + cy, fz + cz
+        out_norm = math.hypot(ox, oy, oz)
         if out_norm > cfg.limit_n:
-            out = out * (cfg.limit_n / out_norm)
-        if not np.isfinite(out).all():
-            out = np.zeros(3)
-        self._prev_force_n = np.asarray(out, dtype=np.float64)
+            k = cfg.limit_n / out_norm
+            ox, oy, oz = ox * k, oy * k, oz * k
+        if not (math.isfinite(ox) and math.isfinite(oy) and math.isfinite(oz)):
+            ox = oy = oz = 0.0
+        self._prev_force_n = np.array((ox, oy, oz), dtype=np.float64)
         if not nonfinite:
-            self._prev_p_m = p.copy()
+            self._prev_p_m = np.array((px, py, pz), dtype=np.float64)
         return ShapedForce(self._prev_force_n.copy(), nonfinite, clamped, limited, fade)
 
 
@@ -336,6 +339,11 @@ class ArmGuard:
         self._q_max = np.asarray(config.q_max_rad, dtype=np.float64)
         self._lo = np.asarray(config.box_lo_in_base, dtype=np.float64)
         self._hi = np.asarray(config.box_hi_in_base, dtype=np.float64)
+        # Float tuples for the per-tick checks (numpy's overhead dominates on 3 values).
+        self._lo_t = tuple(float(x) for x in self._lo)
+        self._hi_t = tuple(float(x) for x in self._hi)
+        self._q_min_t = tuple(float(x) for x in self._q_min)
+        self._q_max_t = tuple(float(x) for x in self._q_max)
         self._last: FloatArray = np.clip(
             np.asarray(q_start_rad, dtype=np.float64), self._q_min, self._q_max
         )
@@ -355,7 +363,8 @@ class ArmGuard:
 
     def _inside(self, q_rad: FloatArray, tol_m: float = 1e-9) -> bool:
         tip = forward(self.geom, q_rad).tip_in_base
-        return bool(np.all(tip >= self._lo - tol_m) and np.all(tip <= self._hi + tol_m))
+        lo, hi = self._lo_t, self._hi_t
+        return all(lo[i] - tol_m <= float(tip[i]) <= hi[i] + tol_m for i in range(3))
 
     def check(self, q_rad: FloatArray, dt_s: float) -> ArmCommand:
         """Decide what to send for the target ``q_rad`` (3,), radians.
@@ -369,23 +378,27 @@ class ArmGuard:
             The :class:`ArmCommand`; when ``send`` is True its ``q_rad`` becomes the reference.
         """
         q = np.asarray(q_rad, dtype=np.float64).reshape(-1)
-        if q.shape != (3,) or not np.isfinite(q).all():
+        if q.shape != (3,) or not all(math.isfinite(float(x)) for x in q):
             return ArmCommand(self.last_q_rad, False, "refused", f"q_rad: not 3 finite angles: {q}")
         outcome, reason = "ok", ""
-        clipped = np.clip(q, self._q_min, self._q_max)
-        if not np.array_equal(clipped, q):
-            j = int(np.argmax(np.abs(clipped - q)))
+        qs = [float(x) for x in q]
+        cl = [
+            min(max(x, lo), hi) for x, lo, hi in zip(qs, self._q_min_t, self._q_max_t, strict=True)
+        ]
+        if cl != qs:
+            j = max(range(3), key=lambda i: abs(cl[i] - qs[i]))
             outcome = "clipped"
-            lo, hi = self._q_min[j], self._q_max[j]
-            reason = f"joint {j} target {q[j]:.3f} rad outside [{lo:.3f}, {hi:.3f}]"
-            q = clipped
+            lo, hi = self._q_min_t[j], self._q_max_t[j]
+            reason = f"joint {j} target {qs[j]:.3f} rad outside [{lo:.3f}, {hi:.3f}]"
+            q = np.array(cl, dtype=np.float64)
         if not self._inside(q):
             tip = forward(self.geom, q).tip_in_base
             ik = inverse(self.geom, np.clip(tip, self._lo, self._hi), q_hint_rad=self._last)
             q = ik.q_rad if self._inside(ik.q_rad, 1e-6) else self._last.copy()
             outcome = "held"
             reason = f"tip {np.round(tip, 4).tolist()} m outside the workspace box"
-        jump = float(np.max(np.abs(q - self._last)))
+        last = self._last
+        jump = max(abs(float(q[i]) - float(last[i])) for i in range(3))
         if self.capturing:
             if jump <= self.config.max_step_rad:
                 self.capturing = False
