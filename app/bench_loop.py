@@ -159,7 +159,7 @@ def _ratio(figures: dict[str, Any]) -> float | None:
     return round(figures["1000"]["p50_us"] / t10, 2) if t10 else None
 
 
-def bench_loop(duration_s: float = 10.0) -> dict[str, Any]:
+def bench_loop(duration_s: float = 10.0, spin_us: float | None = None) -> dict[str, Any]:
     """The ``loop`` section: the console's own 1 kHz loop, in its own process, for ``duration_s``.
 
     This is the product loop (:class:`app.loop_process.LoopProcess`: the embedded
@@ -167,7 +167,11 @@ def bench_loop(duration_s: float = 10.0) -> dict[str, Any]:
     web server attached; ``fuzzyforce bench --section console`` measures it while a
     browser-like client and an API hammer run.
     """
-    settings = ConsoleSettings(viser=False)
+    settings = (
+        ConsoleSettings(viser=False)
+        if spin_us is None
+        else ConsoleSettings(viser=False, loop_spin_us=spin_us)
+    )
     proc = ConsoleLoop(settings.loop_options())
     proc.start()
     try:
@@ -193,6 +197,7 @@ def bench_loop(duration_s: float = 10.0) -> dict[str, Any]:
         "step_us_p50": round(float(last["step_us_p50"]), 1),
         "step_us_p99": round(float(last["step_us_p99"]), 1),
         "status": snap["status"],
+        "spin_us": settings.loop_spin_us,
         "process": "the console's loop process (spawn), simulated devices, demo hand, no server",
     }
 
@@ -209,8 +214,12 @@ def section_step(opts: Any) -> dict[str, Any]:
 
 
 def section_loop(opts: Any) -> dict[str, Any]:
-    """``SECTIONS["loop"]`` for app/bench.py (10 s, or 1 s in quick mode)."""
-    return bench_loop(duration_s=1.0 if bool(getattr(opts, "quick", False)) else 10.0)
+    """``SECTIONS["loop"]`` for app/bench.py: 10 s (1 s quick) at the default tail spin,
+    then the same with plain sleep (``sleep_only``) for comparison, in one run."""
+    duration = 1.0 if bool(getattr(opts, "quick", False)) else 10.0
+    out = bench_loop(duration_s=duration)
+    out["sleep_only"] = bench_loop(duration_s=duration, spin_us=0.0)
+    return out
 
 
 if __name__ == "__main__":  # pragma: no cover - manual run

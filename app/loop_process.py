@@ -735,7 +735,8 @@ def _child_main(
         engine.notes.append(note)
     events.send(("ready", {"snapshot": engine.snapshot(), "rules": rules}))
     snap_every = max(1, round(engine.hz / float(options.get("snapshot_hz", 60.0))))
-    scheduler = TickScheduler(WallClock(), 1.0 / engine.hz)
+    spin_s = float(options.get("loop_spin_us", 200.0)) * 1e-6
+    scheduler = TickScheduler(WallClock(spin_s), 1.0 / engine.hz)
     try:
         for n in itertools.count():
             if stop.is_set():

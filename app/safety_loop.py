@@ -52,16 +52,32 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """``time.perf_counter`` from construction, and ``time.sleep``."""
+    """``time.perf_counter`` from construction, and ``time.sleep``.
 
-    def __init__(self) -> None:
+    Args:
+        spin_s: :meth:`sleep` sleeps all but the last ``spin_s`` seconds and spins
+            through those: the OS wakes a sleeper ~0.1 ms late, and later under load,
+            so spinning the tail trades a little CPU for punctual ticks. 0: plain sleep.
+    """
+
+    def __init__(self, spin_s: float = 0.0) -> None:
+        if not (math.isfinite(spin_s) and spin_s >= 0.0):
+            raise ValueError(f"spin_s: must be finite and >= 0, got {spin_s!r}")
         self._t0 = time.perf_counter()
+        self.spin_s = float(spin_s)
 
     def now(self) -> float:
         return time.perf_counter() - self._t0
 
     def sleep(self, dt_s: float) -> None:
-        time.sleep(dt_s)
+        if self.spin_s <= 0.0:
+            time.sleep(dt_s)
+            return
+        until = time.perf_counter() + dt_s
+        if dt_s > self.spin_s:
+            time.sleep(dt_s - self.spin_s)
+        while time.perf_counter() < until:
+            pass
 
 
 class SimClock:

@@ -109,6 +109,8 @@ class Settings(BaseSettings):
         loop_hz: control loop rate, Hz.
         snapshot_hz: how often the loop publishes its state to the server, Hz.
         scene_hz: how often the 3D scene is redrawn from the latest state, Hz.
+        loop_spin_us: the loop sleeps until this long before each deadline, then spins
+            (punctual ticks for some CPU; 0 sleeps all the way), microseconds.
         loop_nice: the loop process's nice value (lower runs first; below 0 needs
             privileges and is skipped, with a note in the state, without them).
         viser: start the viser 3D view (tests may turn it off).
@@ -144,6 +146,7 @@ class Settings(BaseSettings):
     snapshot_hz: float = Field(default=60.0, gt=0.0, le=1000.0)
     scene_hz: float = Field(default=30.0, gt=0.0, le=120.0)
     loop_nice: int = Field(default=-10, ge=-20, le=19)
+    loop_spin_us: float = Field(default=200.0, ge=0.0, le=1000.0)
     viser: bool = True
     auth: Literal["auto", "on", "off"] = "auto"
     token: SecretStr | None = None
@@ -225,4 +228,5 @@ class Settings(BaseSettings):
             "loop_hz": self.loop_hz,
             "snapshot_hz": self.snapshot_hz,
             "loop_nice": self.loop_nice,
+            "loop_spin_us": self.loop_spin_us,
         }
