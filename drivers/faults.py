@@ -43,7 +43,23 @@ def _check_fault(fault: str, delay_s: float) -> None:
         raise FaultSpecError(f"delay_s: must be finite and >= 0, got {delay_s!r}")
 
 
-class FaultyHaptic:
+class _FaultSwitch:
+    """What both wrappers share: the injected fault, its delay, and healing."""
+
+    fault: str
+    delay_s: float
+
+    def inject(self, fault: str, delay_s: float = 0.0) -> None:
+        """Start misbehaving (``"none"`` heals). Raises FaultSpecError for an unknown fault."""
+        _check_fault(fault, delay_s)
+        self.fault, self.delay_s = fault, float(delay_s)
+
+    def clear(self) -> None:
+        """Heal: calls pass through again."""
+        self.fault = "none"
+
+
+class FaultyHaptic(_FaultSwitch):
     """A :class:`~drivers.base.HapticDevice` that misbehaves on request.
 
     Args:
@@ -66,15 +82,6 @@ class FaultyHaptic:
         self.sent_n: list[FloatArray] = []
         self._sleep = sleep
         self._last: HapticReading | None = None
-
-    def inject(self, fault: str, delay_s: float = 0.0) -> None:
-        """Start misbehaving (``"none"`` heals). Raises FaultSpecError for an unknown fault."""
-        _check_fault(fault, delay_s)
-        self.fault, self.delay_s = fault, float(delay_s)
-
-    def clear(self) -> None:
-        """Heal: calls pass through again."""
-        self.fault = "none"
 
     def open(self) -> None:
         if self.fault == "raise":
@@ -109,7 +116,7 @@ class FaultyHaptic:
         return reading
 
 
-class FaultyArm:
+class FaultyArm(_FaultSwitch):
     """An :class:`~drivers.base.ArmDevice` that misbehaves on request.
 
     Args:
@@ -132,15 +139,6 @@ class FaultyArm:
         self.brakes = 0
         self._sleep = sleep
         self._last: ArmReading | None = None
-
-    def inject(self, fault: str, delay_s: float = 0.0) -> None:
-        """Start misbehaving (``"none"`` heals). Raises FaultSpecError for an unknown fault."""
-        _check_fault(fault, delay_s)
-        self.fault, self.delay_s = fault, float(delay_s)
-
-    def clear(self) -> None:
-        """Heal: calls pass through again."""
-        self.fault = "none"
 
     def open(self) -> None:
         if self.fault == "raise":
