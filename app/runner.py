@@ -133,29 +133,36 @@ class HeadlessRunner:
         q_meas: FloatArray | None = None
         state = self.state
         force = self.force_n
-        while self.tick < end_tick:
-            t = self.tick * dt
-            reading = haptic.exchange(force, t)
-            if self.tick % every == 0:
+        show_tip = self.show_tip
+        exchange, step = haptic.exchange, ctrl.step
+        tick = self.tick
+        # Locals instead of attributes in the loop (the hot path of a headless run);
+        # self.tick, self.last_result and self.source stay live for the hooks.
+        while tick < end_tick:
+            t = tick * dt
+            reading = exchange(force, t)
+            arm_tick = tick % every == 0
+            if arm_tick:
                 arm_reading = arm.read(t)
                 arm_ticks += 1
                 if arm_reading.fresh:
                     q_meas = np.asarray(arm_reading.q_rad, dtype=np.float64)
-                    if self.show_tip is not None:
+                    if show_tip is not None:
                         tip = forward(ctrl.arm, q_meas).tip_in_base
-                        self.show_tip(mapping.to_device(tip), t)
+                        show_tip(mapping.to_device(tip), t)
                 if on_arm is not None:
                     on_arm(t, arm_reading)
-            result, state = ctrl.step(state, reading.position_m, dt, self.source, q_meas)
+            result, state = step(state, reading.position_m, dt, self.source, q_meas)
             q_meas = None
             force = result.device_force_n
-            if self.tick % every == 0:
+            if arm_tick:
                 arm.set_target(result.ik.q_rad, t)
             if on_tick is not None:
                 on_tick(t, reading, result)
             self.last_result = result
-            self.tick += 1
-            if stop is not None and self.tick % every == 0 and stop(t):
+            tick += 1
+            self.tick = tick
+            if stop is not None and tick % every == 0 and stop(t):
                 stopped = True
                 break
         self.state = state

@@ -362,10 +362,11 @@ class NxtMotorModel:
         if not (math.isfinite(dt_s) and dt_s >= 0.0):
             raise ValueError(f"dt_s: {dt_s} must be finite and >= 0")
         remaining = dt_s
+        motors, step = self._motors, self._step_motor
         while remaining > 1e-12:
             h = min(_SUBSTEP_S, remaining)
-            for m in self._motors:
-                self._step_motor(m, h)
+            for m in motors:
+                step(m, h)
             remaining -= h
         self.t_s += dt_s
 
@@ -412,7 +413,33 @@ class NxtMotorModel:
         return 1.0 - progress
 
     def _step_motor(self, m: _Motor, h: float) -> None:
-        target, tau, coasting = self._drive(m, h)
+        # The hot spot of a headless run: _drive and _check_limit's common case are
+        # inlined here with their exact arithmetic (the same floats, in the same order).
+        p = self.params
+        s = m.state
+        mode = s.mode
+        braking = bool(mode & MODE_BRAKE)
+        run_state = s.run_state
+        if not (mode & MODE_ON) or run_state == RUN_IDLE:
+            target, tau, coasting = 0.0, (p.tau_brake_s if braking else p.tau_coast_s), not braking
+        else:
+            power = float(s.power)
+            if run_state in (RUN_RAMP_UP, RUN_RAMP_DOWN):
+                fraction = self._ramp_fraction(m, h)
+                if fraction is not None:
+                    power *= fraction
+            full = p.no_load_rpm * 6.0 * self.battery_mv / p.nominal_mv
+            if mode & MODE_REGULATED and s.regulation_mode in (REG_SPEED, REG_SYNC):
+                # The firmware's speed loop holds power% of nominal full speed.
+                target = power / 100.0 * (p.no_load_rpm * 6.0)
+                target = max(-full, min(full, target))
+            else:
+                mag = max(0.0, abs(power) - p.dead_band_power) / (100.0 - p.dead_band_power)
+                target = math.copysign(mag * full, power)
+            if power == 0.0 and braking:
+                target, tau, coasting = 0.0, p.tau_brake_s, False
+            else:
+                tau, coasting = p.tau_s, not braking
         w = m.speed_dps
         if coasting and (target == 0.0 or (w * target >= 0.0 and abs(w) > abs(target))):
             # No brake in the PWM off phase: slowing down is friction only.
@@ -432,6 +459,9 @@ class NxtMotorModel:
         elif m.angle_deg < m.low_deg:
             m.angle_deg = m.low_deg
             m.speed_dps = max(0.0, m.speed_dps)
+        s = m.state
+        if s.tacho_limit == 0 and s.run_state == RUN_RUNNING:
+            return  # what _check_limit does in this (the servo's) case: nothing
         self._check_limit(m)
 
     def _check_limit(self, m: _Motor) -> None:

@@ -380,6 +380,8 @@ class OperatorModel:
         self.t_s = 0.0
         self._theta_s = 0.0  # the person's own progress clock, nominal seconds
         self._s_m = 0.0
+        # The path segment holding _s_m (kept in step with it: one bisection per step).
+        self._seg_j = self._segment_at(0.0)
         self._x: Vec3 = self._pts[0]
         self._v: Vec3 = (0.0, 0.0, 0.0)
         self._corr: Vec3 = (0.0, 0.0, 0.0)
@@ -426,7 +428,12 @@ class OperatorModel:
     def _s_of_sigma(self, sigma_m: float) -> float:
         """Arc length (m) at effort length ``sigma_m``, linear in the table."""
         sig = self._eff_sigma
-        i = min(max(bisect.bisect_right(sig, sigma_m) - 1, 0), len(sig) - 2)
+        i = bisect.bisect_right(sig, sigma_m) - 1
+        # min(max(i, 0), len(sig) - 2), without the builtin calls (a hot spot).
+        if i < 0:
+            i = 0
+        if len(sig) - 2 < i:
+            i = len(sig) - 2
         s0, s1, g0, g1 = self._eff_s[i], self._eff_s[i + 1], sig[i], sig[i + 1]
         return s0 + (s1 - s0) * (sigma_m - g0) / (g1 - g0) if g1 > g0 else s0
 
@@ -439,6 +446,17 @@ class OperatorModel:
             return w[0]
         i = self._segment_at(s_m)
         u = min(max((s_m - self._s_vertex[i]) / self._seg_len[i], 0.0), 1.0)
+        return w[i] + (w[i + 1] - w[i]) * u
+
+    def _width_here(self) -> float:
+        """:meth:`width_at` the intent's arc length, on the cached segment index."""
+        w = self._widths
+        if w is None:
+            return math.inf
+        if len(w) == 1:
+            return w[0]
+        i = self._seg_j
+        u = min(max((self._s_m - self._s_vertex[i]) / self._seg_len[i], 0.0), 1.0)
         return w[i] + (w[i + 1] - w[i]) * u
 
     def _init_tremor(self) -> None:
@@ -531,7 +549,11 @@ class OperatorModel:
 
     def _segment_at(self, s_m: float) -> int:
         i = bisect.bisect_right(self._s_vertex, s_m) - 1
-        return min(max(i, 0), len(self._seg_len) - 1)
+        last = len(self._seg_len) - 1
+        # min(max(i, 0), last), without the builtin calls (a hot spot).
+        if i < 0:
+            i = 0
+        return last if last < i else i
 
     def _point_at(self, s_m: float) -> Vec3:
         if not self._seg_len:
@@ -556,21 +578,34 @@ class OperatorModel:
             return (tip[0] - a[0], tip[1] - a[1], tip[2] - a[2])
         w = self.params.projection_window_m
         s_lo, s_hi = self._s_m - w, self._s_m + w
+        t0, t1, t2 = tip
+        pts, dirs, s_vertex, seg_len = self._pts, self._dirs, self._s_vertex, self._seg_len
         best_d2 = math.inf
-        best: tuple[Vec3, Vec3] = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        e0 = e1 = e2 = d0 = d1 = d2 = 0.0
+        # Scalar arithmetic (a hot spot); the same operations in the same order as
+        # the vector form r = tip - a, u = clamp(r·d), e = r - d u.
         for i in range(self._segment_at(s_lo), self._segment_at(s_hi) + 1):
-            a, d, s0 = self._pts[i], self._dirs[i], self._s_vertex[i]
-            r = (tip[0] - a[0], tip[1] - a[1], tip[2] - a[2])
-            u_lo = max(0.0, s_lo - s0)
-            u_hi = min(self._seg_len[i], s_hi - s0)
-            u = min(max(_dot(r, d), u_lo), u_hi)
-            e = (r[0] - d[0] * u, r[1] - d[1] * u, r[2] - d[2] * u)
-            d2 = _dot(e, e)
-            if d2 < best_d2:
-                best_d2, best = d2, (e, d)
-        e, d = best
-        along = _dot(e, d)
-        return (e[0] - d[0] * along, e[1] - d[1] * along, e[2] - d[2] * along)
+            a, d, s0 = pts[i], dirs[i], s_vertex[i]
+            r0, r1, r2 = t0 - a[0], t1 - a[1], t2 - a[2]
+            di0, di1, di2 = d
+            # Conditionals instead of min/max calls: the same values (builtins keep
+            # the first argument on ties), at a fraction of the cost.
+            x_lo = s_lo - s0
+            u_lo = x_lo if x_lo > 0.0 else 0.0
+            x_hi, len_i = s_hi - s0, seg_len[i]
+            u_hi = x_hi if x_hi < len_i else len_i
+            u = r0 * di0 + r1 * di1 + r2 * di2
+            if u_lo > u:
+                u = u_lo
+            if u_hi < u:
+                u = u_hi
+            f0, f1, f2 = r0 - di0 * u, r1 - di1 * u, r2 - di2 * u
+            dist2 = f0 * f0 + f1 * f1 + f2 * f2
+            if dist2 < best_d2:
+                best_d2 = dist2
+                e0, e1, e2, d0, d1, d2 = f0, f1, f2, di0, di1, di2
+        along = e0 * d0 + e1 * d1 + e2 * d2
+        return (e0 - d0 * along, e1 - d1 * along, e2 - d2 * along)
 
     # --- dynamics -------------------------------------------------------------
 
@@ -732,7 +767,7 @@ class OperatorModel:
 
     def _dead_band(self, err: Vec3) -> Vec3:
         """Minimum intervention: shrink the horizontal lateral error by the dead band."""
-        band = self.params.tolerance_fraction * 0.5 * self.width_at(self._s_m)
+        band = self.params.tolerance_fraction * 0.5 * self._width_here()
         up = self._up
         if up is not None:
             e_up = _dot(err, up)
@@ -748,35 +783,102 @@ class OperatorModel:
             vert[2] + keep * horiz[2],
         )
 
+    def step_validated(
+        self,
+        n_steps: int,
+        dt_s: float,
+        force_n: Vec3,
+        seen_tip_in_device: Vec3 | None,
+        lo_in_device: Sequence[float],
+        hi_in_device: Sequence[float],
+    ) -> int:
+        """``n_steps`` of :meth:`step` then :meth:`constrain`, on already-validated input.
+
+        The simulated Falcon's hot path: the same arithmetic as calling ``step(dt_s,
+        force_n, seen_tip_in_device)`` and ``constrain(lo, hi)`` ``n_steps`` times, without
+        re-validating the inputs at every step (the caller has: ``force_n`` and the tip are
+        tuples of finite floats, ``dt_s`` is finite and > 0).
+
+        Args:
+            n_steps: steps to take (none if <= 0).
+            dt_s: length of each step, seconds.
+            force_n: (3,) device force on the hand, device frame, newtons.
+            seen_tip_in_device: (3,) the tip shown now, device frame, metres, or None.
+            lo_in_device: (3,) lower corner of the mechanical box, metres.
+            hi_in_device: (3,) upper corner, metres.
+
+        Returns:
+            How many of the steps ended outside the box (and were clipped).
+        """
+        n_int = max(1, math.ceil(dt_s / MAX_INTERNAL_STEP_S - 1e-9))
+        h = dt_s / n_int
+        seen = self._seen
+        substep = self._substep
+        lo0, lo1, lo2 = lo_in_device[0], lo_in_device[1], lo_in_device[2]
+        hi0, hi1, hi2 = hi_in_device[0], hi_in_device[1], hi_in_device[2]
+        clips = 0
+        for _ in range(n_steps):
+            if seen_tip_in_device is not None:
+                self._latest_tip = seen_tip_in_device
+                # Re-showing the same tip adds nothing: the newest sample at or before
+                # the reaction horizon has the same value with or without the repeat.
+                if not seen or seen[-1][1] is not seen_tip_in_device:
+                    seen.append((self.t_s, seen_tip_in_device))
+            for _ in range(n_int):
+                substep(h, force_n)
+            x = self._x
+            if lo0 <= x[0] <= hi0 and lo1 <= x[1] <= hi1 and lo2 <= x[2] <= hi2:
+                continue
+            self.constrain(lo_in_device, hi_in_device)
+            clips += 1
+        return clips
+
+    @property
+    def position_vec3(self) -> Vec3:
+        """(3,) hand position as a tuple of floats, device frame, metres (no array)."""
+        return self._x
+
     def _substep(self, h: float, f: Vec3) -> None:
+        # The hot spot of a headless run: the helpers (_resist_rate, _point_at,
+        # _tremor_next, _normals3) are inlined here with their exact arithmetic.
         p = self.params
         if h != self._decay_h:
             self._set_step(h)
+        has_path = bool(self._seg_len)
 
         # Voluntary reaction to force: what the person "feels" is a low-passed force.
         if p.feel_time_constant_s > 0.0:
             a = self._feel_a
             g = self._felt
-            self._felt = (
+            felt: Vec3 = (
                 g[0] + a * (f[0] - g[0]),
                 g[1] + a * (f[1] - g[1]),
                 g[2] + a * (f[2] - g[2]),
             )
         else:
-            self._felt = f
+            felt = f
+        self._felt = felt
 
         # Intent progress: the nominal profile, on a clock slowed by resistance.
-        if self._theta_s < self.nominal_duration_s:
-            self._theta_s = min(
-                self._theta_s + h * self._resist_rate(self._felt), self.nominal_duration_s
-            )
+        duration = self.nominal_duration_s
+        if self._theta_s < duration:
+            # The slowing law of _resist_rate.
+            t = self._dirs[self._seg_j] if has_path else (0.0, 0.0, 0.0)
+            along = felt[0] * t[0] + felt[1] * t[1] + felt[2] * t[2]
+            l0, l1, l2 = felt[0] - t[0] * along, felt[1] - t[1] * along, felt[2] - t[2] * along
+            push = -along if -along > 0.0 else 0.0  # max(0.0, -along)
+            f_resist = push + p.lateral_weight * math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
+            rate = 1.0 / (1.0 + p.resist_gain_per_n * f_resist)
+            theta = self._theta_s + h * rate
+            self._theta_s = duration if duration < theta else theta
             self._s_m = self._nominal_s(self._theta_s)
+            self._seg_j = self._segment_at(self._s_m)
 
         # Visual correction on the delayed view; at the end the whole error counts
         # (goal-seeking homing on the final waypoint), before it only the lateral part.
         seen = self._delayed_tip()
         if seen is not None and p.visual_gain_per_s > 0.0:
-            if self.intent_finished:
+            if self._theta_s >= duration:
                 end = self._pts[-1]
                 err: Vec3 = (seen[0] - end[0], seen[1] - end[1], seen[2] - end[2])
             else:
@@ -795,12 +897,18 @@ class OperatorModel:
         # Slow drift of the aim: an Ornstein-Uhlenbeck process, exact for any step.
         if p.drift_rms_m > 0.0:
             decay, kick = self._drift_decay, self._drift_kick
-            z = self._normals3()
+            # Three standard normal draws from a block (one generator call per block).
+            if self._normal_i + 3 > len(self._normal_block):
+                self._normal_block = self._rng.standard_normal(3 * 1024).tolist()
+                self._normal_i = 0
+            i = self._normal_i
+            self._normal_i = i + 3
+            z = self._normal_block
             d = self._drift
             self._drift = (
-                d[0] * decay + kick * z[0],
-                d[1] * decay + kick * z[1],
-                d[2] * decay + kick * z[2],
+                d[0] * decay + kick * z[i],
+                d[1] * decay + kick * z[i + 1],
+                d[2] * decay + kick * z[i + 2],
             )
 
         # The hand: m x'' = k (intent - x) - c x' + F_device + F_tremor (semi-implicit Euler).
@@ -809,17 +917,33 @@ class OperatorModel:
         # 5:18004) fit ~0.55 kg, ~6.5 N·s/m, ~135 N/m for the whole arm at a handle;
         # a relaxed pen-hold grip (Israr, Choi & Tan 2006) is lighter, so less mass here.
         self.t_s += h
-        target = self._intent()
-        tremor = self._tremor_next(h) if p.tremor_rms_m > 0.0 else (0.0, 0.0, 0.0)
+        # The intent (_intent / _point_at): path point + correction + drift.
+        if has_path:
+            j = self._seg_j
+            pa, pd, u = self._pts[j], self._dirs[j], self._s_m - self._s_vertex[j]
+            pt: Vec3 = (pa[0] + pd[0] * u, pa[1] + pd[1] * u, pa[2] + pd[2] * u)
+        else:
+            pt = self._pts[0]
+        c, d = self._corr, self._drift
+        target0 = pt[0] + c[0] + d[0]
+        target1 = pt[1] + c[1] + d[1]
+        target2 = pt[2] + c[2] + d[2]
+        if p.tremor_rms_m > 0.0:
+            if h == self._tremor_h and self._tremor_i < len(self._tremor_block):
+                tr = self._tremor_block[self._tremor_i]
+                self._tremor_i += 1
+                tr0, tr1, tr2 = tr[0], tr[1], tr[2]
+            else:
+                tr0, tr1, tr2 = self._tremor_next(h)
+        else:
+            tr0 = tr1 = tr2 = 0.0
         k_h, c_h, m_h = p.hand_stiffness_n_per_m, p.hand_damping_ns_per_m, p.hand_mass_kg
         x, v = self._x, self._v
-        v = (
-            v[0] + h * (k_h * (target[0] - x[0]) - c_h * v[0] + f[0] + tremor[0]) / m_h,
-            v[1] + h * (k_h * (target[1] - x[1]) - c_h * v[1] + f[1] + tremor[1]) / m_h,
-            v[2] + h * (k_h * (target[2] - x[2]) - c_h * v[2] + f[2] + tremor[2]) / m_h,
-        )
-        self._v = v
-        self._x = (x[0] + h * v[0], x[1] + h * v[1], x[2] + h * v[2])
+        v0 = v[0] + h * (k_h * (target0 - x[0]) - c_h * v[0] + f[0] + tr0) / m_h
+        v1 = v[1] + h * (k_h * (target1 - x[1]) - c_h * v[1] + f[1] + tr1) / m_h
+        v2 = v[2] + h * (k_h * (target2 - x[2]) - c_h * v[2] + f[2] + tr2) / m_h
+        self._v = (v0, v1, v2)
+        self._x = (x[0] + h * v0, x[1] + h * v1, x[2] + h * v2)
 
     def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
         """Apply a mechanical stop: clip the hand to the box, stop motion into the walls.

@@ -358,8 +358,23 @@ class SimFalcon:
     @property
     def position_in_device(self) -> FloatArray:
         """(3,) grip position now, clipped to the workspace, device frame, metres."""
-        x = self._hand.position_in_device if self._hand is not None else self._rest_m
-        return np.asarray(np.clip(x, self.lo_in_device, self.hi_in_device), dtype=np.float64)
+        hand = self._hand
+        if isinstance(hand, OperatorModel):
+            x: Sequence[float] = hand.position_vec3
+        else:
+            x = np.asarray(
+                hand.position_in_device if hand is not None else self._rest_m, dtype=np.float64
+            ).tolist()
+        # Plain floats: np.clip costs more than the rest of an exchange.
+        lo, hi = self._lo_t, self._hi_t
+        return np.array(
+            [
+                min(max(float(x[0]), lo[0]), hi[0]),
+                min(max(float(x[1]), lo[1]), hi[1]),
+                min(max(float(x[2]), lo[2]), hi[2]),
+            ],
+            dtype=np.float64,
+        )
 
     @property
     def force_n(self) -> FloatArray:
@@ -398,6 +413,12 @@ class SimFalcon:
             n = max_steps
             target = self._steps_done + n
         hand = self._hand
+        if isinstance(hand, OperatorModel):
+            # The hot path: force and tip are already validated float tuples.
+            self.clip_count += hand.step_validated(
+                n, self.substep_s, self._force_n, self._tip_in_device, self._lo_t, self._hi_t
+            )
+            n = 0
         for _ in range(max(n, 0)):
             if hand is not None:
                 hand.step(self.substep_s, self._force_n, self._tip_in_device)

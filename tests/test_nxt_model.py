@@ -9,7 +9,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from drivers.nxt_model import JointDrive, MotorMap, MotorMapError, MotorParams, NxtMotorModel
+from drivers.nxt_model import (
+    JointDrive,
+    MotorMap,
+    MotorMapError,
+    MotorParams,
+    NxtMotorModel,
+    _Motor,
+)
 from drivers.nxt_protocol import (
     MODE_BRAKE,
     MODE_ON,
@@ -226,3 +233,60 @@ def test_motor_map_validation_and_dict_round_trip() -> None:
 
 def test_params_speed_unit() -> None:
     assert MotorParams().no_load_dps == pytest.approx(FULL_DPS)
+
+
+def _reference_step(model: NxtMotorModel, m: _Motor, h: float) -> None:
+    """One motor sub-step written out from _drive and _check_limit (the unfused form)."""
+    target, tau, coasting = model._drive(m, h)
+    w = m.speed_dps
+    if coasting and (target == 0.0 or (w * target >= 0.0 and abs(w) > abs(target))):
+        tau = model.params.tau_coast_s
+    if w == 0.0 and target == 0.0:
+        return
+    decay = math.exp(-h / tau)
+    m.angle_deg += target * h + (w - target) * tau * (1.0 - decay)
+    m.speed_dps = target + (w - target) * decay
+    if abs(m.speed_dps) < 1e-6 and target == 0.0:
+        m.speed_dps = 0.0
+    if m.angle_deg > m.high_deg:
+        m.angle_deg = m.high_deg
+        m.speed_dps = min(0.0, m.speed_dps)
+    elif m.angle_deg < m.low_deg:
+        m.angle_deg = m.low_deg
+        m.speed_dps = max(0.0, m.speed_dps)
+    model._check_limit(m)
+
+
+@pytest.mark.parametrize(
+    ("mode", "power", "run", "limit"),
+    [
+        (MODE_ON | MODE_REGULATED, 60, RUN_RUNNING, 0),
+        (MODE_ON | MODE_BRAKE | MODE_REGULATED, 0, RUN_RUNNING, 0),
+        (MODE_ON, -40, RUN_RUNNING, 0),
+        (MODE_ON, 4, RUN_RUNNING, 0),
+        (MODE_ON | MODE_BRAKE, 80, RUN_RUNNING, 90),
+        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 0),
+        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 200),
+        (0, 0, RUN_IDLE, 0),
+    ],
+)
+def test_fused_motor_step_is_the_unfused_form_exactly(
+    mode: int, power: int, run: int, limit: int
+) -> None:
+    # Two models in the same state: one advanced by advance(), one by the reference.
+    fast, ref = NxtMotorModel(free_map()), NxtMotorModel(free_map())
+    spin = OutputState(0, 100, MODE_ON, REG_IDLE, 0, RUN_RUNNING, 0)
+    state = OutputState(0, power, mode, REG_SPEED, 0, run, limit)
+    for model in (fast, ref):
+        model.set_output_state(spin)
+    for k in range(700):
+        if k == 150:
+            fast.set_output_state(state)
+            ref.set_output_state(state)
+        fast.advance(1e-3)
+        for m in ref._motors:
+            _reference_step(ref, m, 1e-3)
+        ref.t_s += 1e-3
+    for a, b in zip(fast._motors, ref._motors, strict=True):
+        assert (a.angle_deg, a.speed_dps, a.state) == (b.angle_deg, b.speed_dps, b.state)
+    assert fast.motor_speed_dps(0) != 0.0 or power == 0 or run == RUN_IDLE or limit > 0

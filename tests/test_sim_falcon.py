@@ -463,3 +463,45 @@ def test_precomputed_tremor_is_the_tremor_force() -> None:
         got = op._tremor_next(1e-3)
         if k in (1, 1023, 1024, 1025, 2049):
             np.testing.assert_allclose(got, op.tremor_force_n(k * 1e-3), atol=1e-12)
+
+
+def test_validated_fast_path_is_step_then_constrain_exactly() -> None:
+    # The Falcon's hot path must be the same arithmetic as the validated one: a
+    # narrow-path, tremor-and-drift operator, a changing tip, forces that push the
+    # hand through a small box (so it is clipped), in chunks of varying length.
+    def make() -> OperatorModel:
+        return OperatorModel(PATH_STEP, seed=7, width_m=WIDTH_STEP, up_in_device=(0.0, 1.0, 0.0))
+
+    slow, fast = make(), make()
+    lo, hi = (-0.03, -0.004, 0.12), (0.03, 0.004, 0.13)
+    slow_clips = fast_clips = 0
+    k = 0
+    for chunk in itertools.cycle((1, 3, 20, 7)):
+        if k >= 3000:
+            break
+        f = (0.0, 3.0 if (k // 400) % 2 else -0.5, 0.2)
+        tip = (float(slow.position_in_device[0]), 0.002, 0.125 + 1e-6 * (k // 20))
+        for _ in range(chunk):
+            slow.step(1e-3, np.array(f), np.array(tip))
+            slow_clips += slow.constrain(lo, hi)
+        fast_clips += fast.step_validated(chunk, 1e-3, f, tip, lo, hi)
+        k += chunk
+    assert slow_clips > 0
+    assert fast_clips == slow_clips
+    assert fast.position_vec3 == tuple(slow.position_in_device.tolist())
+    assert fast.velocity_in_device.tolist() == slow.velocity_in_device.tolist()
+    assert fast.t_s == slow.t_s
+
+
+def test_operator_step_matches_the_pre_optimisation_model_bit_for_bit() -> None:
+    # Pinned from the operator model before its hot path was inlined (same seed, same
+    # inputs): the inlining must not change a single bit of the trajectory.
+    op = OperatorModel(PATH_STEP, seed=7, width_m=WIDTH_STEP, up_in_device=(0.0, 1.0, 0.0))
+    for k in range(4000):
+        f = np.array([-0.3, -0.8 if (k // 500) % 2 else 0.4, 0.1])
+        tip = op.position_in_device + np.array([0.0, 0.003, -0.001]) if k % 20 == 0 else None
+        op.step(1e-3, f, tip)
+        op.constrain((-0.03, -0.004, 0.12), (0.03, 0.004, 0.13))
+    assert op.position_in_device.tolist() == [0.014660072105779092, -0.004, 0.12563222807783933]
+    assert op.velocity_in_device.tolist() == [0.005449297612985969, 0.0, 0.010764924908062419]
+    assert op.progress == 0.9272368391934723
