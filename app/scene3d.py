@@ -189,25 +189,28 @@ class Scene3D:
             for c in self.arm.components
         ]
         n = len(self.arm.components)
-        zeros = np.zeros((n, 2, 3))
-        zeros[:, 1, 2] = 1e-6
-        self.arrows = s.add_arrows(
-            "/forces/components",
-            zeros,
-            colors=(255, 80, 200),
-            shaft_radius=0.003,
-            head_radius=0.007,
-            head_length=0.012,
-        )
-        total = np.zeros((1, 2, 3))
-        total[:, 1, 2] = 1e-6
-        self.total_arrow = s.add_arrows(
-            "/forces/total",
-            total,
-            colors=(255, 40, 40),
-            shaft_radius=0.005,
-            head_radius=0.011,
-            head_length=0.02,
+        self.arrows = self._add_arrows("/forces/components", n, (255, 80, 200), 0.003, 0.007, 0.012)
+        self.total_arrow = self._add_arrows("/forces/total", 1, (255, 40, 40), 0.005, 0.011, 0.02)
+
+    def _add_arrows(
+        self,
+        path: str,
+        n: int,
+        rgb: tuple[int, int, int],
+        shaft_m: float,
+        head_radius_m: float,
+        head_length_m: float,
+    ) -> Any:
+        """``n`` force arrows starting as zero-length stubs (viser needs a direction)."""
+        stubs = np.zeros((n, 2, 3))
+        stubs[:, 1, 2] = 1e-6
+        return self.server.scene.add_arrows(
+            path,
+            stubs,
+            colors=rgb,
+            shaft_radius=shaft_m,
+            head_radius=head_radius_m,
+            head_length=head_length_m,
         )
 
     def _rebuild_shells(self, delta_f: float) -> None:
