@@ -55,7 +55,6 @@ what meets the 1 kHz budget. ``backend="auto"`` picks numba when importable.
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
 import re
@@ -67,6 +66,8 @@ from typing import Any, Literal, TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from core.jit import compile_kernel, numba_module
 
 FloatArray: TypeAlias = NDArray[np.float64]
 IntArray: TypeAlias = NDArray[np.intp]
@@ -667,13 +668,11 @@ def _numba_kernel() -> Callable[..., None] | None:
     if _NUMBA_TRIED:
         return _NUMBA_KERNEL
     _NUMBA_TRIED = True
-    try:
-        numba = importlib.import_module("numba")
-    except ImportError:
+    if numba_module() is None:
         return None
     global _interval
-    _interval = numba.njit(cache=False, nogil=True)(_interval_py)
-    kernel: Callable[..., None] = numba.njit(cache=False, nogil=True, fastmath=False)(_kernel_loop)
+    _interval = compile_kernel(_interval_py)
+    kernel: Callable[..., None] = compile_kernel(_kernel_loop)
     _NUMBA_KERNEL = kernel
     return kernel
 

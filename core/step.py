@@ -13,7 +13,6 @@ Shapes: C components (3 for the NXT arm), K obstacles.
 
 from __future__ import annotations
 
-import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from core.fields import range_for_floor, threshold
 from core.forces import aggregate, axis_distances, component_forces, to_device
 from core.fuzzy import SpreadSystems
 from core.geometry import CollisionWorld, Proximity, Scene
+from core.jit import compile_kernel, numba_module
 from core.kinematics import ArmGeometry, ArmPose, IKResult, forward, inverse
 from core.mapping import DeviceMapping
 
@@ -487,14 +487,10 @@ def _kernels() -> dict[str, Callable[..., Any]]:
     if _KERNELS_TRIED:
         return _KERNELS
     _KERNELS_TRIED = True
-    try:
-        numba = importlib.import_module("numba")
-    except ImportError:  # pragma: no cover - numba is a dependency
+    if numba_module() is None:  # pragma: no cover - numba is a dependency
         return _KERNELS
-    # error_model="numpy": a division by zero gives inf/nan as in the numpy reference
-    # (which the validated inputs never reach) instead of raising inside the loop.
-    jit = numba.njit(cache=False, nogil=True, fastmath=False, error_model="numpy")
-    compiled = {
+    jit = compile_kernel
+    compiled: dict[str, Callable[..., Any]] = {
         "follow": jit(_follow_py),
         "moved": jit(_moved_py),
         "motion": jit(_motion_py),
