@@ -43,6 +43,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from core.jit import compile_kernel
+
 FloatArray = NDArray[np.float64]
 
 COMPONENTS: tuple[str, str, str] = ("upper_arm", "forearm", "gripper")
@@ -175,6 +177,7 @@ class ArmGeometry:
     name: str = "arm"
     description: str = ""
     _radii: FloatArray = field(init=False, repr=False, compare=False)
+    _packed: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self._validate()
@@ -182,6 +185,20 @@ class ArmGeometry:
         radii.flags.writeable = False
         # Shared read-only array: ArmPose hands it out on every tick without a copy.
         object.__setattr__(self, "_radii", radii)
+        packed = np.array(
+            [*self.link_lengths_m, self.shoulder_height_m, *self.q_min_rad, *self.q_max_rad],
+            dtype=np.float64,
+        )
+        packed.flags.writeable = False
+        object.__setattr__(self, "_packed", packed)
+
+    @property
+    def packed(self) -> FloatArray:
+        """(10,) read-only: link lengths (3), shoulder height, q_min (3), q_max (3); SI units.
+
+        The form the kinematics kernels take the geometry in.
+        """
+        return self._packed
 
     def _validate(self) -> None:
         def finite(path: str, x: float) -> None:
@@ -401,19 +418,334 @@ def _default_geometry() -> ArmGeometry:
     return _from_json_text(text, "core/data/arm.json")
 
 
-def _tip_dist(l1: float, l2: float, elbow: float) -> float:
+# ---------------------------------------------------------------------- kernels
+#
+# Forward and inverse kinematics run on every haptic tick, inside the control step's
+# compiled kernel (core.step) as well as from Python. They are written once, as plain
+# functions of floats and of the packed geometry vector ``g`` (ArmGeometry.packed),
+# which numba compiles unchanged (core.jit); run uncompiled they give the same floats.
+
+# Layout of the packed geometry vector.
+_G_L1, _G_L2, _G_L3, _G_H = 0, 1, 2, 3
+_G_QMIN, _G_QMAX = 4, 7
+_G_SIZE = 10
+
+# Why a target was not reachable (bit flags of the inverse kernel's code).
+_WHY_BEYOND, _WHY_INSIDE, _WHY_SHOULDER, _WHY_YAW = 1, 2, 4, 8
+_WHY_TEXT = (
+    (_WHY_BEYOND, "beyond reach"),
+    (_WHY_INSIDE, "inside minimum reach"),
+    (_WHY_SHOULDER, "joint limit: shoulder"),
+    (_WHY_YAW, "joint limit: yaw"),
+)
+
+
+def reason_text(code: int) -> str:
+    """The :attr:`IKResult.reason` text for an inverse-kinematics reason code (0: '')."""
+    return "; ".join(text for bit, text in _WHY_TEXT if code & bit)
+
+
+def _tip_dist_py(l1: float, l2: float, elbow: float) -> float:
     """Shoulder-to-tip distance for an elbow angle (l2 includes the gripper)."""
     return math.sqrt(max(l1 * l1 + l2 * l2 + 2.0 * l1 * l2 * math.cos(elbow), 0.0))
 
 
-def _reach(geom: ArmGeometry) -> tuple[float, float]:
-    l1 = geom.link_lengths_m[0]
-    l2 = geom.link_lengths_m[1] + geom.link_lengths_m[2]
-    lo, hi = geom.q_min_rad[2], geom.q_max_rad[2]
+def _reach_k_py(g: FloatArray) -> tuple[float, float]:
+    """(nearest, farthest) shoulder-to-tip distance allowed by the elbow limits, metres."""
+    l1 = g[_G_L1]
+    l2 = g[_G_L2] + g[_G_L3]
+    lo, hi = g[_G_QMIN + 2], g[_G_QMAX + 2]
     # The distance falls monotonically with |elbow| on [0, π]: extremes at the ends, or 0.
     d_far = l1 + l2 if lo <= 0.0 <= hi else max(_tip_dist(l1, l2, lo), _tip_dist(l1, l2, hi))
     d_near = min(_tip_dist(l1, l2, lo), _tip_dist(l1, l2, hi))
     return d_near, d_far
+
+
+def _reach(geom: ArmGeometry) -> tuple[float, float]:
+    return _reach_k(geom.packed)
+
+
+def _chain_k_py(g: FloatArray, yaw: float, sh: float, el: float, out: FloatArray, at: int) -> None:
+    """Shoulder, elbow, wrist and tip in base, written to ``out[at:at + 12]``, metres.
+
+    The one place forward kinematics is computed, so that :func:`forward`,
+    :func:`inverse` and the control step agree to the last bit.
+    """
+    l1, l2, l3, h = g[_G_L1], g[_G_L2], g[_G_L3], g[_G_H]
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    c1, s1 = math.cos(sh), math.sin(sh)
+    c12, s12 = math.cos(sh + el), math.sin(sh + el)
+    # Work in the arm's vertical plane (rho = horizontal distance along the yaw heading).
+    r_elbow, z_elbow = l1 * c1, h + l1 * s1
+    r_wrist, z_wrist = r_elbow + l2 * c12, z_elbow + l2 * s12
+    r_tip, z_tip = r_wrist + l3 * c12, z_wrist + l3 * s12
+    out[at + 0] = 0.0
+    out[at + 1] = 0.0
+    out[at + 2] = h
+    out[at + 3] = r_elbow * cy
+    out[at + 4] = r_elbow * sy
+    out[at + 5] = z_elbow
+    out[at + 6] = r_wrist * cy
+    out[at + 7] = r_wrist * sy
+    out[at + 8] = z_wrist
+    out[at + 9] = r_tip * cy
+    out[at + 10] = r_tip * sy
+    out[at + 11] = z_tip
+
+
+def _pose_k_py(g: FloatArray, yaw: float, sh: float, el: float, out: FloatArray, at: int) -> None:
+    """A whole pose into ``out[at:at + 33]``: joints (12), segment end points (18), q (3).
+
+    Segment ``c`` runs from joint point ``c`` to joint point ``c + 1``.
+    """
+    _chain_k(g, yaw, sh, el, out, at)
+    for c in range(3):
+        for j in range(6):
+            out[at + 12 + 6 * c + j] = out[at + 3 * c + j]
+    out[at + 30] = yaw
+    out[at + 31] = sh
+    out[at + 32] = el
+
+
+def _wrap_pi_py(a: float) -> float:
+    """Angle wrapped into [-π, π)."""
+    return (a + math.pi) % _TWO_PI - math.pi
+
+
+def _in_range_py(a: float, lo: float, hi: float) -> tuple[bool, float]:
+    """``a`` shifted by a multiple of 2π into [lo, hi] (tolerance included, then clamped).
+
+    Returns:
+        (found, the representative nearest the middle of the range).
+    """
+    mid = 0.5 * (lo + hi)
+    a = mid + _wrap_pi(a - mid)
+    for i in range(3):
+        cand = a if i == 0 else (a - _TWO_PI if i == 1 else a + _TWO_PI)
+        if lo - _LIMIT_TOL_RAD <= cand <= hi + _LIMIT_TOL_RAD:
+            return True, min(max(cand, lo), hi)
+    return False, 0.0
+
+
+def _yaw_toward_py(
+    g: FloatArray, heading: float, has_hint: bool, hint: float
+) -> tuple[float, bool]:
+    """The allowed yaw pointing the arm's plane at ``heading``, or the nearest limit.
+
+    Returns:
+        (yaw, clamped): clamped is True when no allowed yaw points at ``heading``.
+    """
+    lo, hi = g[_G_QMIN], g[_G_QMAX]
+    first = lo + (heading - lo) % _TWO_PI
+    if first <= hi + _LIMIT_TOL_RAD:
+        # Several representatives exist only when the range spans 2π: follow the hint.
+        best = min(first, hi)
+        if has_hint and first + _TWO_PI <= hi and abs(first + _TWO_PI - hint) < abs(best - hint):
+            best = first + _TWO_PI
+        return best, False
+    # Outside the range: the nearest limit in circular distance.
+    to_hi = first - hi
+    to_lo = lo + _TWO_PI - first
+    return (hi if to_hi <= to_lo else lo), True
+
+
+def _nearest_on_arc_py(
+    cx: float,
+    cz: float,
+    radius: float,
+    base: float,
+    lo: float,
+    hi: float,
+    tr: float,
+    tz: float,
+) -> tuple[float, float]:
+    """Nearest point to (tr, tz) on the arc ``c + radius·(cos, sin)(base + t)``, t in [lo, hi].
+
+    Returns:
+        (t, squared distance).
+    """
+    alpha = math.atan2(tz - cz, tr - cx)
+    t = lo + (alpha - base - lo) % _TWO_PI
+    best_t, best_d2 = lo, math.inf
+    # Candidates in order: the unconstrained nearest angle (when on the arc), then the ends.
+    for i in range(3):
+        if i == 0 and t > hi:
+            continue
+        c = t if i == 0 else (lo if i == 1 else hi)
+        dr = cx + radius * math.cos(base + c) - tr
+        dz = cz + radius * math.sin(base + c) - tz
+        d2 = dr * dr + dz * dz
+        if d2 < best_d2:
+            best_t, best_d2 = c, d2
+    return best_t, best_d2
+
+
+def _planar_solve_py(
+    g: FloatArray, rho: float, zs: float, elbow_up: bool
+) -> tuple[bool, float, float]:
+    """Exact (shoulder, elbow) reaching (rho, zs) in the arm plane within limits.
+
+    ``rho`` is the signed horizontal coordinate along the yaw heading, ``zs`` the height
+    above the shoulder, metres.
+
+    Returns:
+        (found, shoulder, elbow).
+    """
+    l1 = g[_G_L1]
+    l2 = g[_G_L2] + g[_G_L3]
+    c3 = (rho * rho + zs * zs - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    if not -1.0 - 1e-12 <= c3 <= 1.0 + 1e-12:
+        return False, 0.0, 0.0
+    bend = math.acos(min(max(c3, -1.0), 1.0))
+    s_lo, s_hi = g[_G_QMIN + 1], g[_G_QMAX + 1]
+    e_lo, e_hi = g[_G_QMIN + 2], g[_G_QMAX + 2]
+    aim = math.atan2(zs, rho)
+    first = -1.0 if elbow_up else 1.0
+    for i in range(2):
+        el = (first if i == 0 else -first) * bend
+        if not e_lo - _LIMIT_TOL_RAD <= el <= e_hi + _LIMIT_TOL_RAD:
+            continue
+        el = min(max(el, e_lo), e_hi)
+        ok, sh = _in_range(aim - math.atan2(l2 * math.sin(el), l1 + l2 * math.cos(el)), s_lo, s_hi)
+        if ok:
+            return True, sh, el
+    return False, 0.0, 0.0
+
+
+def _planar_project_py(g: FloatArray, rho: float, zs: float) -> tuple[float, float, float]:
+    """Nearest point of the planar reachable set to (rho, zs): (shoulder, elbow, dist²).
+
+    The set is the image of the joint-limit rectangle; its boundary lies on the images of
+    the rectangle's edges (circular arcs) and of the straight-elbow singularity, so the
+    nearest of those arcs' nearest points is the exact projection.
+    """
+    l1 = g[_G_L1]
+    l2 = g[_G_L2] + g[_G_L3]
+    s_lo, s_hi = g[_G_QMIN + 1], g[_G_QMAX + 1]
+    e_lo, e_hi = g[_G_QMIN + 2], g[_G_QMAX + 2]
+    b_sh, b_el, b_d2 = s_lo, e_lo, math.inf
+    straight = e_lo < 0.0 < e_hi
+    for i in range(3):
+        if i == 2 and not straight:
+            continue
+        el = e_lo if i == 0 else (e_hi if i == 1 else 0.0)
+        # Fixed elbow: the tip circles the shoulder at radius |l1 + l2·e^{i·el}|.
+        radius = _tip_dist(l1, l2, el)
+        offset = math.atan2(l2 * math.sin(el), l1 + l2 * math.cos(el))
+        sh, d2 = _nearest_on_arc(0.0, 0.0, radius, offset, s_lo, s_hi, rho, zs)
+        if d2 < b_d2:
+            b_sh, b_el, b_d2 = sh, el, d2
+    for i in range(2):
+        sh = s_lo if i == 0 else s_hi
+        # Fixed shoulder: the tip circles the elbow at radius l2.
+        el, d2 = _nearest_on_arc(l1 * math.cos(sh), l1 * math.sin(sh), l2, sh, e_lo, e_hi, rho, zs)
+        if d2 < b_d2:
+            b_sh, b_el, b_d2 = sh, el, d2
+    return b_sh, b_el, b_d2
+
+
+def _inverse_k_py(
+    g: FloatArray,
+    x: float,
+    y: float,
+    z: float,
+    has_hint: bool,
+    hint: float,
+    elbow_up: bool,
+    out: FloatArray,
+    at: int,
+) -> int:
+    """:func:`inverse`'s solution into ``out[at:at + 7]``: q (3), reached tip (3), error (m).
+
+    Returns:
+        0 when reachable, else the reason code (bit flags ``_WHY_*``).
+    """
+    horiz = np.hypot(x, y)
+    zs = z - g[_G_H]
+    if horiz <= _AXIS_EPS_M:
+        # On the yaw axis every yaw reaches the target: keep the hint's (or 0), within limits.
+        heading = min(max(hint if has_hint else 0.0, g[_G_QMIN]), g[_G_QMAX])
+    else:
+        heading = math.atan2(y, x)
+
+    # Two planes can hold the target: facing it (rho > 0) or facing away (rho < 0, reached
+    # with the shoulder past vertical). Solve each at its nearest allowed yaw.
+    found = False
+    best_key = math.inf
+    q0 = q1 = q2 = 0.0
+    have_fallback = False
+    f_yaw = f_sh = f_el = f_err2 = 0.0
+    f_clamped = False
+    for i in range(2):
+        flip = 0.0 if i == 0 else math.pi
+        yaw, clamped = _yaw_toward(g, heading + flip, has_hint, hint)
+        delta = heading - yaw
+        rho = horiz * math.cos(delta)
+        off_plane = horiz * math.sin(delta)
+        ok, sh, el = _planar_solve(g, rho, zs, elbow_up)
+        if ok and not clamped:
+            key = abs(_wrap_pi(yaw - hint)) if has_hint else 0.0
+            if not found or key < best_key - 1e-12:
+                found, best_key = True, key
+                q0, q1, q2 = yaw, sh, el
+            if best_key < 0.5 * math.pi:
+                # The other plane's yaw is about π away: it cannot be nearer the hint.
+                break
+            continue
+        if not found:
+            # The in-plane target may lie inside the plane's reachable set (only the yaw
+            # was clamped); otherwise its nearest point is on the set's boundary.
+            d2 = 0.0
+            if not ok:
+                sh, el, d2 = _planar_project(g, rho, zs)
+            err2 = d2 + off_plane * off_plane
+            if not have_fallback or err2 < f_err2:
+                have_fallback = True
+                f_yaw, f_sh, f_el, f_err2, f_clamped = yaw, sh, el, err2, clamped
+
+    code = 0
+    if not found:
+        # Every candidate plane either solved or was projected: the fallback exists.
+        q0, q1, q2 = f_yaw, f_sh, f_el
+        d_near, d_far = _reach_k(g)
+        dist = np.hypot(horiz, zs)
+        if dist > d_far:
+            code |= _WHY_BEYOND
+        elif dist < d_near:
+            code |= _WHY_INSIDE
+        elif not f_clamped:
+            code |= _WHY_SHOULDER
+        if f_clamped:
+            code |= _WHY_YAW
+        if code == 0:
+            code = _WHY_SHOULDER
+    out[at + 0] = q0
+    out[at + 1] = q1
+    out[at + 2] = q2
+    # The reached tip by forward kinematics, through the same chain.
+    chain = np.empty(12)
+    _chain_k(g, q0, q1, q2, chain, 0)
+    out[at + 3] = chain[9]
+    out[at + 4] = chain[10]
+    out[at + 5] = chain[11]
+    dx, dy, dz = chain[9] - x, chain[10] - y, chain[11] - z
+    out[at + 6] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    return code
+
+
+# The compiled kernels (numba compiles each on its first call; core.jit caches them on
+# disk). Kernels call one another through these names.
+_tip_dist = compile_kernel(_tip_dist_py)
+_reach_k = compile_kernel(_reach_k_py)
+_chain_k = compile_kernel(_chain_k_py)
+_pose_k = compile_kernel(_pose_k_py)
+_wrap_pi = compile_kernel(_wrap_pi_py)
+_in_range = compile_kernel(_in_range_py)
+_yaw_toward = compile_kernel(_yaw_toward_py)
+_nearest_on_arc = compile_kernel(_nearest_on_arc_py)
+_planar_solve = compile_kernel(_planar_solve_py)
+_planar_project = compile_kernel(_planar_project_py)
+_inverse_k = compile_kernel(_inverse_k_py)
 
 
 # ---------------------------------------------------------------------- records
@@ -461,11 +793,6 @@ class IKResult:
     reason: str
 
 
-def _frozen(a: FloatArray) -> FloatArray:
-    a.flags.writeable = False
-    return a
-
-
 def _as3(x: ArrayLike, name: str) -> tuple[float, float, float]:
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (3,):
@@ -475,29 +802,6 @@ def _as3(x: ArrayLike, name: str) -> tuple[float, float, float]:
 
 
 # ---------------------------------------------------------------------- forward
-
-
-def _chain(geom: ArmGeometry, yaw: float, sh: float, el: float) -> list[float]:
-    """Shoulder, elbow, wrist and tip in base, flattened (12,), metres.
-
-    The one place forward kinematics is computed, so that :func:`forward` and
-    :func:`inverse` agree to the last bit.
-    """
-    l1, l2, l3 = geom.link_lengths_m
-    h = geom.shoulder_height_m
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    c1, s1 = math.cos(sh), math.sin(sh)
-    c12, s12 = math.cos(sh + el), math.sin(sh + el)
-    # Work in the arm's vertical plane (rho = horizontal distance along the yaw heading).
-    r_elbow, z_elbow = l1 * c1, h + l1 * s1
-    r_wrist, z_wrist = r_elbow + l2 * c12, z_elbow + l2 * s12
-    r_tip, z_tip = r_wrist + l3 * c12, z_wrist + l3 * s12
-    return [
-        0.0, 0.0, h,
-        r_elbow * cy, r_elbow * sy, z_elbow,
-        r_wrist * cy, r_wrist * sy, z_wrist,
-        r_tip * cy, r_tip * sy, z_tip,
-    ]  # fmt: skip
 
 
 def forward(geom: ArmGeometry, q_rad: ArrayLike) -> ArmPose:
@@ -517,10 +821,15 @@ def forward(geom: ArmGeometry, q_rad: ArrayLike) -> ArmPose:
         ValueError: ``q_rad`` is not of shape (3,).
     """
     yaw, sh, el = _as3(q_rad, "q_rad")
-    c = _chain(geom, yaw, sh, el)
     # One allocation for everything (this runs every tick): joints (12), segment end
-    # points (18: joint c then joint c + 1), q (3); the record's arrays are views of it.
-    buf = np.array(c + c[:6] + c[3:9] + c[6:] + [yaw, sh, el], dtype=np.float64)
+    # points (18), q (3); the record's arrays are views of it.
+    buf = np.empty(33)
+    _pose_k(geom.packed, yaw, sh, el, buf, 0)
+    return pose_from_buffer(geom, buf)
+
+
+def pose_from_buffer(geom: ArmGeometry, buf: FloatArray) -> ArmPose:
+    """The :class:`ArmPose` viewing a (33,) buffer laid out by the pose kernel (made read-only)."""
     buf.flags.writeable = False
     return ArmPose(
         q_rad=buf[30:],
@@ -559,132 +868,6 @@ def clamp_to_limits(geom: ArmGeometry, q_rad: ArrayLike) -> FloatArray:
 
 
 # ---------------------------------------------------------------------- inverse
-
-
-def _wrap_pi(a: float) -> float:
-    """Angle wrapped into [-π, π)."""
-    return (a + math.pi) % _TWO_PI - math.pi
-
-
-def _in_range(a: float, lo: float, hi: float) -> float | None:
-    """``a`` shifted by a multiple of 2π into [lo, hi] (tolerance included, then clamped).
-
-    Returns the representative nearest the middle of the range, or None if there is none.
-    """
-    mid = 0.5 * (lo + hi)
-    a = mid + _wrap_pi(a - mid)
-    for cand in (a, a - _TWO_PI, a + _TWO_PI):
-        if lo - _LIMIT_TOL_RAD <= cand <= hi + _LIMIT_TOL_RAD:
-            return min(max(cand, lo), hi)
-    return None
-
-
-def _yaw_toward(geom: ArmGeometry, heading: float, hint: float | None) -> tuple[float, bool]:
-    """The allowed yaw pointing the arm's plane at ``heading``, or the nearest limit.
-
-    Returns:
-        (yaw, clamped): clamped is True when no allowed yaw points at ``heading``.
-    """
-    lo, hi = geom.q_min_rad[0], geom.q_max_rad[0]
-    first = lo + (heading - lo) % _TWO_PI
-    if first <= hi + _LIMIT_TOL_RAD:
-        # Several representatives exist only when the range spans 2π: follow the hint.
-        best = min(first, hi)
-        if (
-            hint is not None
-            and first + _TWO_PI <= hi
-            and abs(first + _TWO_PI - hint) < abs(best - hint)
-        ):
-            best = first + _TWO_PI
-        return best, False
-    # Outside the range: the nearest limit in circular distance.
-    to_hi = first - hi
-    to_lo = lo + _TWO_PI - first
-    return (hi if to_hi <= to_lo else lo), True
-
-
-def _nearest_on_arc(
-    cx: float,
-    cz: float,
-    radius: float,
-    base: float,
-    lo: float,
-    hi: float,
-    tr: float,
-    tz: float,
-) -> tuple[float, float]:
-    """Nearest point to (tr, tz) on the arc ``c + radius·(cos, sin)(base + t)``, t in [lo, hi].
-
-    Returns:
-        (t, squared distance).
-    """
-    alpha = math.atan2(tz - cz, tr - cx)
-    t = lo + (alpha - base - lo) % _TWO_PI
-    cands = (t, lo, hi) if t <= hi else (lo, hi)
-    best_t, best_d2 = lo, math.inf
-    for c in cands:
-        dr = cx + radius * math.cos(base + c) - tr
-        dz = cz + radius * math.sin(base + c) - tz
-        d2 = dr * dr + dz * dz
-        if d2 < best_d2:
-            best_t, best_d2 = c, d2
-    return best_t, best_d2
-
-
-def _planar_solve(
-    geom: ArmGeometry, rho: float, zs: float, elbow_up: bool
-) -> tuple[float, float] | None:
-    """Exact (shoulder, elbow) reaching (rho, zs) in the arm plane within limits, or None.
-
-    ``rho`` is the signed horizontal coordinate along the yaw heading, ``zs`` the height
-    above the shoulder, metres.
-    """
-    l1 = geom.link_lengths_m[0]
-    l2 = geom.link_lengths_m[1] + geom.link_lengths_m[2]
-    c3 = (rho * rho + zs * zs - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
-    if not -1.0 - 1e-12 <= c3 <= 1.0 + 1e-12:
-        return None
-    bend = math.acos(min(max(c3, -1.0), 1.0))
-    s_lo, s_hi = geom.q_min_rad[1], geom.q_max_rad[1]
-    e_lo, e_hi = geom.q_min_rad[2], geom.q_max_rad[2]
-    aim = math.atan2(zs, rho)
-    for sign in (-1.0, 1.0) if elbow_up else (1.0, -1.0):
-        el = sign * bend
-        if not e_lo - _LIMIT_TOL_RAD <= el <= e_hi + _LIMIT_TOL_RAD:
-            continue
-        el = min(max(el, e_lo), e_hi)
-        sh = _in_range(aim - math.atan2(l2 * math.sin(el), l1 + l2 * math.cos(el)), s_lo, s_hi)
-        if sh is not None:
-            return sh, el
-    return None
-
-
-def _planar_project(geom: ArmGeometry, rho: float, zs: float) -> tuple[float, float, float]:
-    """Nearest point of the planar reachable set to (rho, zs): (shoulder, elbow, dist²).
-
-    The set is the image of the joint-limit rectangle; its boundary lies on the images of
-    the rectangle's edges (circular arcs) and of the straight-elbow singularity, so the
-    nearest of those arcs' nearest points is the exact projection.
-    """
-    l1 = geom.link_lengths_m[0]
-    l2 = geom.link_lengths_m[1] + geom.link_lengths_m[2]
-    s_lo, s_hi = geom.q_min_rad[1], geom.q_max_rad[1]
-    e_lo, e_hi = geom.q_min_rad[2], geom.q_max_rad[2]
-    best = (s_lo, e_lo, math.inf)
-    elbows = (e_lo, e_hi, 0.0) if e_lo < 0.0 < e_hi else (e_lo, e_hi)
-    for el in elbows:
-        # Fixed elbow: the tip circles the shoulder at radius |l1 + l2·e^{i·el}|.
-        radius = _tip_dist(l1, l2, el)
-        offset = math.atan2(l2 * math.sin(el), l1 + l2 * math.cos(el))
-        sh, d2 = _nearest_on_arc(0.0, 0.0, radius, offset, s_lo, s_hi, rho, zs)
-        if d2 < best[2]:
-            best = (sh, el, d2)
-    for sh in (s_lo, s_hi):
-        # Fixed shoulder: the tip circles the elbow at radius l2.
-        el, d2 = _nearest_on_arc(l1 * math.cos(sh), l1 * math.sin(sh), l2, sh, e_lo, e_hi, rho, zs)
-        if d2 < best[2]:
-            best = (sh, el, d2)
-    return best
 
 
 def inverse(
@@ -726,76 +909,29 @@ def inverse(
     x, y, z = _as3(p_in_base, "p_in_base")
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         raise ValueError(f"p_in_base: must be finite, got {(x, y, z)}")
-    hint: float | None = None
+    hint = 0.0
     if q_hint_rad is not None:
         hint = _as3(q_hint_rad, "q_hint_rad")[0]
         if not math.isfinite(hint):
             raise ValueError(f"q_hint_rad: yaw must be finite, got {hint}")
-    horiz = math.hypot(x, y)
-    zs = z - geom.shoulder_height_m
-    if horiz <= _AXIS_EPS_M:
-        # On the yaw axis every yaw reaches the target: keep the hint's (or 0), within limits.
-        heading = min(max(0.0 if hint is None else hint, geom.q_min_rad[0]), geom.q_max_rad[0])
-    else:
-        heading = math.atan2(y, x)
+    buf = np.empty(7)
+    code = int(_inverse_k(geom.packed, x, y, z, q_hint_rad is not None, hint, elbow_up, buf, 0))
+    return ik_from_buffer(buf, code)
 
-    # Two planes can hold the target: facing it (rho > 0) or facing away (rho < 0, reached
-    # with the shoulder past vertical). Solve each at its nearest allowed yaw.
-    best_q: Vec3 | None = None
-    best_key = math.inf
-    fallback: tuple[float, float, float, float, bool] | None = None  # yaw, sh, el, err², clamped
-    for flip in (0.0, math.pi):
-        yaw, clamped = _yaw_toward(geom, heading + flip, hint)
-        delta = heading - yaw
-        rho = horiz * math.cos(delta)
-        off_plane = horiz * math.sin(delta)
-        sol = _planar_solve(geom, rho, zs, elbow_up)
-        if sol is not None and not clamped:
-            key = 0.0 if hint is None else abs(_wrap_pi(yaw - hint))
-            if best_q is None or key < best_key - 1e-12:
-                best_q, best_key = (yaw, sol[0], sol[1]), key
-            if best_key < 0.5 * math.pi:
-                # The other plane's yaw is about π away: it cannot be nearer the hint.
-                break
-            continue
-        if best_q is None:
-            # The in-plane target may lie inside the plane's reachable set (only the yaw
-            # was clamped); otherwise its nearest point is on the set's boundary.
-            sh, el, d2 = (
-                (sol[0], sol[1], 0.0) if sol is not None else _planar_project(geom, rho, zs)
-            )
-            err2 = d2 + off_plane * off_plane
-            if fallback is None or err2 < fallback[3]:
-                fallback = (yaw, sh, el, err2, clamped)
 
-    reason = ""
-    if best_q is not None:
-        q = best_q
-    else:
-        assert fallback is not None  # every candidate plane either solved or projected
-        q = (fallback[0], fallback[1], fallback[2])
-        reasons = []
-        d_near, d_far = _reach(geom)
-        dist = math.hypot(horiz, zs)
-        if dist > d_far:
-            reasons.append("beyond reach")
-        elif dist < d_near:
-            reasons.append("inside minimum reach")
-        elif not fallback[4]:
-            reasons.append("joint limit: shoulder")
-        if fallback[4]:
-            reasons.append("joint limit: yaw")
-        reason = "; ".join(reasons) or "joint limit: shoulder"
+def ik_from_buffer(buf: FloatArray, code: int) -> IKResult:
+    """The :class:`IKResult` viewing a (7,) buffer laid out by the inverse kernel.
 
-    tip = _chain(geom, *q)[9:]
-    err = math.sqrt((tip[0] - x) ** 2 + (tip[1] - y) ** 2 + (tip[2] - z) ** 2)
-    buf = _frozen(np.array([*q, *tip], dtype=np.float64))
+    ``buf`` holds q (3), the reached tip (3) and the error (m); it is made read-only.
+    ``code`` is the kernel's reason code (0: reachable).
+    """
+    buf.flags.writeable = False
     return IKResult(
         q_rad=buf[:3],
-        reachable=best_q is not None,
-        p_reached_in_base=buf[3:],
-        error_m=err,
-        reason=reason,
+        reachable=code == 0,
+        p_reached_in_base=buf[3:6],
+        error_m=float(buf[6]),
+        reason=reason_text(code),
     )
 
 
