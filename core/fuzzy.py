@@ -677,6 +677,16 @@ def _numba_kernel() -> Callable[..., None] | None:
     return kernel
 
 
+def loop_kernel() -> Callable[..., None]:
+    """The spread kernel ``(d, v, *SpreadModel.kernel_args, out) -> None``.
+
+    Compiled when numba is available (else the same function in Python); ``d`` and
+    ``v`` are (B,) float64 inputs and ``out`` the (B,) spreads it writes.
+    """
+    kernel = _numba_kernel()
+    return _kernel_loop if kernel is None else kernel
+
+
 def _interval_py(u: FloatArray, x: float, lim: FloatArray) -> int:  # pragma: no cover - compiled
     """Index j with u[j] <= x < u[j + 1] (N - 1 at the top), as np.interp's search finds it.
 
@@ -853,6 +863,12 @@ class SpreadModel:
         )
         if kernel is not None:
             self._spread_flat(np.zeros(1), np.zeros(1))  # JIT compile now, not in the loop
+
+    @property
+    def kernel_args(self) -> tuple[Any, ...]:
+        """The compiled tables, as the loop kernel takes them after ``(d, v)``: see
+        :func:`loop_kernel` (the control step calls the kernel from its own)."""
+        return self._args
 
     @property
     def backend(self) -> str:

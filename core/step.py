@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -23,10 +23,20 @@ from numpy.typing import NDArray
 
 from core.fields import range_for_floor, threshold
 from core.forces import aggregate, axis_distances, component_forces, to_device
-from core.fuzzy import SpreadSystems
+from core.fuzzy import RuleBase, SpreadModel, SpreadSystems, loop_kernel
 from core.geometry import CollisionWorld, Proximity, Scene
 from core.jit import compile_kernel, numba_module
-from core.kinematics import ArmGeometry, ArmPose, IKResult, forward, inverse
+from core.kinematics import (
+    ArmGeometry,
+    ArmPose,
+    IKResult,
+    _inverse_k,
+    _pose_k,
+    forward,
+    ik_from_buffer,
+    inverse,
+    pose_from_buffer,
+)
 from core.mapping import DeviceMapping
 
 FloatArray = NDArray[np.float64]
@@ -44,6 +54,10 @@ class SpreadSource(Protocol):
     def spreads(self, distance_m: FloatArray, speed_mps: FloatArray) -> FloatArray:
         """(C, 3) spreads, metres, from (C, 3) distances (m) and (C, 3) speeds (m/s)."""
         ...
+
+
+# How the compiled step gets the spreads (see StaticSpread.kernel_spec).
+_SPREAD_CONSTANT, _SPREAD_FUZZY, _SPREAD_FROM_PYTHON = 0, 1, 2
 
 
 class SpreadError(ValueError):
@@ -71,6 +85,10 @@ class StaticSpread:
     def spreads(self, distance_m: FloatArray, speed_mps: FloatArray) -> FloatArray:
         return np.full(distance_m.shape, self.sigma_m, dtype=np.float64)
 
+    def kernel_spec(self) -> tuple[int, float, tuple[Any, ...] | None]:
+        """How the compiled step computes these spreads: (mode 0 = constant, sigma, None)."""
+        return _SPREAD_CONSTANT, self.sigma_m, None
+
 
 class FuzzySpread:
     """The dynamic method: spreads from the compiled fuzzy systems (MODEL.md section 6).
@@ -95,6 +113,18 @@ class FuzzySpread:
 
     def spreads(self, distance_m: FloatArray, speed_mps: FloatArray) -> FloatArray:
         return self.systems.spreads(distance_m, speed_mps, self.component_names)
+
+    def kernel_spec(self) -> tuple[int, float, tuple[Any, ...] | None]:
+        """How the compiled step computes these spreads.
+
+        One shared compiled model (no per-component overrides): (mode 1, 0, its kernel
+        arguments), evaluated inside the step kernel; otherwise (mode 2, 0, None): the
+        step kernel stops for :meth:`spreads` to be called from Python.
+        """
+        model = self.systems.default
+        if self.systems.overrides or model.backend != "numba":
+            return _SPREAD_FROM_PYTHON, 0.0, None
+        return _SPREAD_FUZZY, 0.0, model.kernel_args
 
 
 def free_motion_spread_m(
@@ -134,10 +164,15 @@ class StepConfig:
         velocity_tau_s: time constant of the low-pass on component velocities, seconds.
         d_max_m: distance reported when nothing is near, metres (the fuzzy distance
             universe's top is the natural choice).
-        requery_m: the collision world is queried again once any capsule end point has
-            moved this far since the last query, metres; in between, every cached pair's
-            separation follows its witness point on the moving capsule (first order,
-            exact for a face contact under translation). 0 queries every step.
+        requery_m: a component's pairs are queried again from the collision world once
+            one of its capsule end points may have moved this far since its last query,
+            metres; in between, every cached pair's separation follows its witness point
+            on the moving capsule (first order, exact for a face contact under
+            translation). 0 queries every component at every step.
+        requery_early: fraction of ``requery_m`` from which one component (the one that
+            moved most) is queried again ahead of time, at most one per step, so that
+            the three components' queries fall on different ticks instead of adding up
+            in one; in (0, 1], 1 disables it.
     """
 
     delta_f: float = 0.05
@@ -149,6 +184,7 @@ class StepConfig:
     velocity_tau_s: float = 0.02
     d_max_m: float = 0.1
     requery_m: float = 2e-3
+    requery_early: float = 0.75
 
     def __post_init__(self) -> None:
         checks = (
@@ -161,6 +197,7 @@ class StepConfig:
             ("velocity_tau_s", self.velocity_tau_s >= 0.0, ">= 0"),
             ("d_max_m", self.d_max_m > 0.0, "> 0"),
             ("requery_m", self.requery_m >= 0.0, ">= 0"),
+            ("requery_early", 0.0 < self.requery_early <= 1.0, "in (0, 1]"),
         )
         for name, ok, what in checks:
             value = getattr(self, name)
@@ -172,19 +209,77 @@ class StepConfigError(ValueError):
     """A step tunable is out of range; the message names it."""
 
 
+# Packed pair layout (one row per (component, obstacle) pair), shared by the cache and
+# the step kernel: float columns, then the witness parameter in the cache only.
+_PF_PC, _PF_PK, _PF_D, _PF_SEP, _PF_N, _PF_T = 0, 3, 6, 7, 10, 13
+_PF_OUT = 13  # columns of a step's pairs (no witness parameter)
+_PF_CACHE = 14  # columns of the cache's pairs
+
+
+def _pack_pairs(prox: Proximity, witness_t: FloatArray | None) -> tuple[FloatArray, IntArray]:
+    """(P, 13 or 14) float and (P, 2) int rows of the pairs, read-only (see ``_PF_*``)."""
+    n = len(prox)
+    pf = np.empty((n, _PF_OUT if witness_t is None else _PF_CACHE), dtype=np.float64)
+    pf[:, _PF_PC : _PF_PC + 3] = prox.p_component
+    pf[:, _PF_PK : _PF_PK + 3] = prox.p_obstacle
+    pf[:, _PF_D] = prox.signed_distance_m
+    pf[:, _PF_SEP : _PF_SEP + 3] = prox.separation
+    pf[:, _PF_N : _PF_N + 3] = prox.normal
+    if witness_t is not None:
+        pf[:, _PF_T] = witness_t
+    pi = np.empty((n, 2), dtype=np.int64)
+    pi[:, 0] = prox.component
+    pi[:, 1] = prox.obstacle
+    pf.flags.writeable = False
+    pi.flags.writeable = False
+    return pf, pi
+
+
+def _unpack_pairs(pf: FloatArray, pi: IntArray) -> Proximity:
+    """The :class:`Proximity` viewing packed rows (no copy)."""
+    return Proximity(
+        component=pi[:, 0],
+        obstacle=pi[:, 1],
+        p_component=pf[:, _PF_PC : _PF_PC + 3],
+        p_obstacle=pf[:, _PF_PK : _PF_PK + 3],
+        signed_distance_m=pf[:, _PF_D],
+        separation=pf[:, _PF_SEP : _PF_SEP + 3],
+        normal=pf[:, _PF_N : _PF_N + 3],
+    )
+
+
 @dataclass(frozen=True)
 class ProximityCache:
-    """The last full collision query and what is needed to follow its pairs.
+    """The components' last collision queries and what is needed to follow their pairs.
+
+    Components are queried at different ticks, so each row of ``segments_in_base`` is
+    its component's capsule axis *at that component's last query*.
 
     Attributes:
-        segments_in_base: (C, 2, 3) capsule axes at the query.
-        proximity: pairs found within ``reach + requery_m`` at the query.
+        segments_in_base: (C, 2, 3) each component's capsule axis at its last query.
+        proximity: pairs found within ``reach + requery_m`` at those queries, sorted by
+            component.
         witness_t: (P,) parameter in [0, 1] of each pair's witness point on its axis.
     """
 
     segments_in_base: FloatArray
     proximity: Proximity
     witness_t: FloatArray
+    _pf: FloatArray = field(init=False, repr=False, compare=False)
+    _pi: IntArray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        seg = np.array(self.segments_in_base, dtype=np.float64)
+        seg.flags.writeable = False
+        object.__setattr__(self, "segments_in_base", seg)
+        pf, pi = _pack_pairs(self.proximity, self.witness_t)
+        object.__setattr__(self, "_pf", pf)
+        object.__setattr__(self, "_pi", pi)
+
+
+def _frozen(a: FloatArray) -> FloatArray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True)
@@ -197,18 +292,42 @@ class ControlState:
         centres_in_base: (C, 3) component reference points (segment midpoints) of the
             last prediction, or None before the first step.
         velocity_mps: (C, 3) low-passed component velocities, base frame, m/s.
-        cache: the last full proximity query, or None.
+        cache: the components' last proximity queries, or None.
     """
 
     q_base_rad: FloatArray
     centres_in_base: FloatArray | None = None
-    velocity_mps: FloatArray = field(default_factory=lambda: np.zeros((3, 3)))
+    velocity_mps: FloatArray = field(default_factory=lambda: _frozen(np.zeros((3, 3))))
     cache: ProximityCache | None = None
 
 
-@dataclass(frozen=True)
+# Layout of the step kernel's float record (C = 3 components, K obstacles).
+_O_TARGET = 0  # (3,) target, base frame
+_O_IK = 3  # q (3), reached tip (3), error (1): the inverse kernel's layout
+_O_POSE = 10  # joints (12), segment end points (18), q (3): the pose kernel's layout
+_O_SEG = _O_POSE + 12
+_O_CENTRES = 43  # (C, 3)
+_O_VEL = 52  # (C, 3)
+_O_DIST = 61  # (C, 3)
+_O_SPREAD = 70  # (C, 3)
+_O_CFORCE = 79  # (C, 3)
+_O_FORCE = 88  # (3,)
+_O_DEVICE = 91  # (3,)
+_O_MIN_D = 94
+_O_SIZE = 95
+
+# Layout of the controller's packed constants (Controller._cfg).
+_C_DEV, _C_BASE, _C_SCALE, _C_D2B = 0, 3, 6, 7
+_C_REQUERY, _C_EARLY, _C_TAU_V, _C_DMAX = 16, 17, 18, 19
+_C_FLOOR, _C_EPS, _C_GAIN, _C_NPU, _C_LIMIT = 20, 21, 22, 23, 24
+_C_SIZE = 25
+
+
 class StepResult:
     """Everything the scene and the telemetry need from one step (base frame, SI units).
+
+    A view of the step's packed record: each attribute is built when first read (most
+    ticks read only the device force), and every array is read-only.
 
     Attributes:
         target_in_base: (3,) desired end-effector position from the device.
@@ -223,27 +342,98 @@ class StepResult:
         device_force_n: (3,) force for the device, device frame, newtons, clamped.
         in_contact: True when any component touches or penetrates an obstacle.
         min_distance_m: smallest signed distance of any pair (inf when none is near).
-        queried: True when this step ran a full collision query (else followed the cache).
+        queried: True when this step ran a collision query (else followed the cache).
     """
 
-    target_in_base: FloatArray
-    ik: IKResult
-    pose: ArmPose
-    proximity: Proximity
-    distance_m: FloatArray
-    velocity_mps: FloatArray
-    spread_m: FloatArray
-    component_force: FloatArray
-    force_in_base: FloatArray
-    device_force_n: FloatArray
-    in_contact: bool
-    min_distance_m: float = float("inf")
-    queried: bool = True
+    __slots__ = ("_f", "_geom", "_ik", "_ik_code", "_pf", "_pi", "_pose", "_prox", "queried")
+
+    def __init__(
+        self,
+        record: FloatArray,
+        ik_code: int,
+        pairs_f: FloatArray,
+        pairs_i: IntArray,
+        geom: ArmGeometry,
+        queried: bool,
+    ) -> None:
+        record.flags.writeable = False
+        self._f = record
+        self._ik_code = ik_code
+        self._pf = pairs_f
+        self._pi = pairs_i
+        self._geom = geom
+        self.queried = queried
+        self._ik: IKResult | None = None
+        self._pose: ArmPose | None = None
+        self._prox: Proximity | None = None
+
+    def _c3(self, at: int) -> FloatArray:
+        return self._f[at : at + 9].reshape(3, 3)
+
+    @property
+    def target_in_base(self) -> FloatArray:
+        return self._f[_O_TARGET : _O_TARGET + 3]
+
+    @property
+    def ik(self) -> IKResult:
+        if self._ik is None:
+            self._ik = ik_from_buffer(self._f[_O_IK : _O_IK + 7], self._ik_code)
+        return self._ik
+
+    @property
+    def pose(self) -> ArmPose:
+        if self._pose is None:
+            self._pose = pose_from_buffer(self._geom, self._f[_O_POSE : _O_POSE + 33])
+        return self._pose
+
+    @property
+    def proximity(self) -> Proximity:
+        if self._prox is None:
+            self._prox = _unpack_pairs(self._pf, self._pi)
+        return self._prox
+
+    @property
+    def distance_m(self) -> FloatArray:
+        return self._c3(_O_DIST)
+
+    @property
+    def velocity_mps(self) -> FloatArray:
+        return self._c3(_O_VEL)
+
+    @property
+    def spread_m(self) -> FloatArray:
+        return self._c3(_O_SPREAD)
+
+    @property
+    def component_force(self) -> FloatArray:
+        return self._c3(_O_CFORCE)
+
+    @property
+    def force_in_base(self) -> FloatArray:
+        return self._f[_O_FORCE : _O_FORCE + 3]
+
+    @property
+    def device_force_n(self) -> FloatArray:
+        return self._f[_O_DEVICE : _O_DEVICE + 3]
+
+    @property
+    def min_distance_m(self) -> float:
+        return float(self._f[_O_MIN_D])
+
+    @property
+    def in_contact(self) -> bool:
+        return bool(self._f[_O_MIN_D] <= 0.0)
 
     @property
     def out_of_reach(self) -> bool:
         """True when the device asked for a point the arm cannot reach."""
-        return not self.ik.reachable
+        return self._ik_code != 0
+
+    def __repr__(self) -> str:
+        return (
+            f"StepResult(device_force_n={self.device_force_n.tolist()}, "
+            f"min_distance_m={self.min_distance_m}, queried={self.queried})"
+        )
 
 
 def _witness_t(segments_in_base: FloatArray, prox: Proximity) -> FloatArray:
@@ -263,8 +453,10 @@ def follow(cache: ProximityCache, segments_in_base: FloatArray, reach_m: float) 
     cached normal (``d + n . delta``, exact while the witness stays on a flat face and
     the capsule translates). The normal is kept. Pairs now beyond ``reach_m`` are dropped.
 
+    This is the numpy reference of the step kernel's follow (tests compare the two).
+
     Args:
-        cache: the last full query.
+        cache: the last queries.
         segments_in_base: (C, 2, 3) capsule axes now, base frame, metres.
         reach_m: pairs with signed distance below this are kept, metres.
 
@@ -282,102 +474,94 @@ def follow(cache: ProximityCache, segments_in_base: FloatArray, reach_m: float) 
     )
     dist = prox.signed_distance_m + np.einsum("ij,ij->i", prox.normal, delta)
     keep = dist < reach_m
-    if not keep.all():
-        c = c[keep]
-        delta = delta[keep]
-        dist = dist[keep]
-        prox = Proximity(
-            c,
-            prox.obstacle[keep],
-            prox.p_component[keep],
-            prox.p_obstacle[keep],
-            prox.signed_distance_m[keep],
-            prox.separation[keep],
-            prox.normal[keep],
-        )
     return Proximity(
-        component=c,
-        obstacle=prox.obstacle,
-        p_component=prox.p_component + delta,
-        p_obstacle=prox.p_obstacle,
-        signed_distance_m=dist,
-        separation=prox.separation + delta,
-        normal=prox.normal,
+        component=c[keep],
+        obstacle=prox.obstacle[keep],
+        p_component=(prox.p_component + delta)[keep],
+        p_obstacle=prox.p_obstacle[keep],
+        signed_distance_m=dist[keep],
+        separation=(prox.separation + delta)[keep],
+        normal=prox.normal[keep],
     )
 
 
 # ------------------------------------------------------------------ hot-path kernels
 #
 # The step's numerics on a few (P, 3) arrays are cheap; numpy's per-call overhead on
-# such small arrays is not (each ufunc ~1-5 us, dozens per step). These loops do the
-# same arithmetic as core.forces and follow() (same formulas, same order of
-# operations) in three compiled calls per step. They are compiled with numba once
-# per process, when the first Controller is built (never inside the loop); without
-# numba the step runs the numpy reference functions instead.
-# tests/test_perf_equivalence.py checks the two paths agree.
+# such small arrays is not (each ufunc ~1-5 us, dozens per step), nor is Python's on
+# a few hundred float operations. The whole step but the collision query is one
+# compiled call (_step_py): the mapping, inverse and forward kinematics
+# (core.kinematics' kernels), the re-query decision, follow, velocities and axis
+# distances, the fuzzy spreads (core.fuzzy's kernel) and the forces, with the same
+# formulas as core.forces and follow() above. They are compiled with numba
+# (core.jit, cached on disk) and warmed when the first Controller is built, never
+# inside the loop; without numba the same functions run as Python.
+# tests/test_perf_equivalence.py checks them against the numpy reference.
+
+
+def _requery_mask_py(
+    seg: FloatArray, old: FloatArray, has_cache: bool, requery_m: float, early: float
+) -> int:
+    """Bit mask of the components to query again now (bit c: component c).
+
+    Every component whose end points may have moved more than ``requery_m`` since its
+    last query (the cached pairs are no longer sure to hold every pair in reach); if
+    none, the one that moved most once it passes ``early * requery_m`` (ahead of time,
+    so that the components' queries spread over ticks).
+    """
+    n_c = seg.shape[0]
+    if not has_cache or requery_m <= 0.0:
+        return int((1 << n_c) - 1)
+    mandatory = 0
+    best = -1
+    best_moved = early * requery_m
+    for c in range(n_c):
+        moved = 0.0
+        for e in range(2):
+            for j in range(3):
+                moved = max(moved, abs(seg[c, e, j] - old[c, e, j]))
+        # Each coordinate moved <= `moved`, so a point moved <= sqrt(3) * moved.
+        moved *= 1.7320508075688772
+        if moved > requery_m:
+            mandatory |= 1 << c
+        elif moved > best_moved:
+            best, best_moved = c, moved
+    if mandatory or best < 0:
+        return mandatory
+    return 1 << best
 
 
 def _follow_py(
     seg: FloatArray,
     old: FloatArray,
-    witness_t: FloatArray,
-    comp: IntArray,
-    obst: IntArray,
-    p_c: FloatArray,
-    p_k: FloatArray,
-    dist: FloatArray,
-    sep: FloatArray,
-    normal: FloatArray,
+    cpf: FloatArray,
+    cpi: IntArray,
     reach_m: float,
-) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`follow`'s arithmetic: the kept pairs' arrays (P', ...) as new arrays."""
-    n = comp.shape[0]
-    keep = np.empty(n, dtype=np.int64)
-    delta = np.empty((n, 3), dtype=np.float64)
-    d_new = np.empty(n, dtype=np.float64)
+) -> tuple[FloatArray, IntArray]:
+    """:func:`follow`'s arithmetic on packed rows: the kept pairs, (P', 13) and (P', 2)."""
+    n = cpi.shape[0]
+    out_f = np.empty((n, _PF_OUT), dtype=np.float64)
+    out_i = np.empty((n, 2), dtype=np.int64)
     m = 0
     for i in range(n):
-        c = comp[i]
-        t = witness_t[i]
+        c = cpi[i, 0]
+        t = cpf[i, _PF_T]
         s = 1.0 - t
         acc = 0.0
         for j in range(3):
             dj = s * (seg[c, 0, j] - old[c, 0, j]) + t * (seg[c, 1, j] - old[c, 1, j])
-            delta[i, j] = dj
-            acc += normal[i, j] * dj
-        di = dist[i] + acc
+            out_f[m, _PF_PC + j] = cpf[i, _PF_PC + j] + dj
+            out_f[m, _PF_PK + j] = cpf[i, _PF_PK + j]
+            out_f[m, _PF_SEP + j] = cpf[i, _PF_SEP + j] + dj
+            out_f[m, _PF_N + j] = cpf[i, _PF_N + j]
+            acc += cpf[i, _PF_N + j] * dj
+        di = cpf[i, _PF_D] + acc
         if di < reach_m:
-            keep[m] = i
-            d_new[m] = di
+            out_f[m, _PF_D] = di
+            out_i[m, 0] = c
+            out_i[m, 1] = cpi[i, 1]
             m += 1
-    c_out = np.empty(m, dtype=np.int64)
-    k_out = np.empty(m, dtype=np.int64)
-    pc_out = np.empty((m, 3), dtype=np.float64)
-    pk_out = np.empty((m, 3), dtype=np.float64)
-    d_out = np.empty(m, dtype=np.float64)
-    sep_out = np.empty((m, 3), dtype=np.float64)
-    n_out = np.empty((m, 3), dtype=np.float64)
-    for r in range(m):
-        i = keep[r]
-        c_out[r] = comp[i]
-        k_out[r] = obst[i]
-        d_out[r] = d_new[r]
-        for j in range(3):
-            pc_out[r, j] = p_c[i, j] + delta[i, j]
-            pk_out[r, j] = p_k[i, j]
-            sep_out[r, j] = sep[i, j] + delta[i, j]
-            n_out[r, j] = normal[i, j]
-    return c_out, k_out, pc_out, pk_out, d_out, sep_out, n_out
-
-
-def _moved_py(seg: FloatArray, old: FloatArray) -> float:
-    """Largest coordinate change between two (C, 2, 3) arrays."""
-    out = 0.0
-    for c in range(seg.shape[0]):
-        for e in range(2):
-            for j in range(3):
-                out = max(out, abs(seg[c, e, j] - old[c, e, j]))
-    return out
+    return out_f[:m], out_i[:m]
 
 
 def _motion_py(
@@ -477,44 +661,175 @@ def _forces_py(
     return comp_force, force, dev
 
 
+def _put3_py(out: FloatArray, at: int, a: FloatArray) -> None:
+    """Write a (C, 3) or (3,) array into ``out[at:]``, row by row."""
+    flat = a.reshape(-1)
+    for i in range(flat.shape[0]):
+        out[at + i] = flat[i]
+
+
+def _step_py(
+    phase: int,
+    px: float,
+    py: float,
+    pz: float,
+    has_hint: bool,
+    hint: float,
+    cfg: FloatArray,
+    g: FloatArray,
+    seg_old: FloatArray,
+    cpf: FloatArray,
+    cpi: IntArray,
+    has_cache: bool,
+    reach_m: float,
+    prev_centres: FloatArray,
+    velocity: FloatArray,
+    has_prev: bool,
+    dt_s: float,
+    tau_obstacle_m: FloatArray,
+    sigma_obstacle_m: FloatArray,
+    spread_mode: int,
+    sigma_static: float,
+    fz: tuple[Any, ...],
+    rec: FloatArray,
+) -> tuple[int, int, int, FloatArray, IntArray]:
+    """One step in phases, writing the record ``rec`` (layout ``_O_*``).
+
+    Phase 0 predicts (mapping, inverse and forward kinematics) and decides the
+    re-query; with nothing to re-query it goes on as phase 1. Phase 1 follows the
+    cache, computes velocities and distances and, unless the spreads come from
+    Python, goes on as phase 2. Phase 2 computes the forces from ``rec``'s spreads.
+
+    Returns:
+        (status, ik reason code, re-query mask, pairs (P, 13), pairs (P, 2)). Status 0:
+        done; 1: query the components in the mask again and call phase 1 with the new
+        cache; 2: write the spreads into ``rec`` and call phase 2.
+    """
+    empty_f = np.empty((0, _PF_OUT), dtype=np.float64)
+    empty_i = np.empty((0, 2), dtype=np.int64)
+    code = 0
+    if phase == 0:
+        d0 = px - cfg[_C_DEV]
+        d1 = py - cfg[_C_DEV + 1]
+        d2 = pz - cfg[_C_DEV + 2]
+        scale = cfg[_C_SCALE]
+        for j in range(3):
+            r = _C_D2B + 3 * j
+            rec[_O_TARGET + j] = cfg[_C_BASE + j] + scale * (
+                d0 * cfg[r] + d1 * cfg[r + 1] + d2 * cfg[r + 2]
+            )
+        code = _inverse_k(
+            g, rec[_O_TARGET], rec[_O_TARGET + 1], rec[_O_TARGET + 2], has_hint, hint, True,
+            rec, _O_IK,
+        )  # fmt: skip
+        _pose_k(g, rec[_O_IK], rec[_O_IK + 1], rec[_O_IK + 2], rec, _O_POSE)
+        seg = rec[_O_SEG : _O_SEG + 18].reshape((3, 2, 3))
+        mask = _requery_mask(seg, seg_old, has_cache, cfg[_C_REQUERY], cfg[_C_EARLY])
+        if mask != 0:
+            return 1, code, mask, empty_f, empty_i
+        phase = 1
+    seg = rec[_O_SEG : _O_SEG + 18].reshape((3, 2, 3))
+    pf, pi = _follow(seg, seg_old, cpf, cpi, reach_m)
+    comp = pi[:, 0]
+    obst = pi[:, 1]
+    dist = pf[:, _PF_D]
+    normal = pf[:, _PF_N : _PF_N + 3]
+    if phase == 1:
+        centres, vel, distance = _motion(
+            seg, prev_centres, velocity, dt_s, cfg[_C_TAU_V], has_prev, comp, obst, dist,
+            normal, tau_obstacle_m, cfg[_C_DMAX],
+        )  # fmt: skip
+        _put3(rec, _O_CENTRES, centres)
+        _put3(rec, _O_VEL, vel)
+        _put3(rec, _O_DIST, distance)
+        if spread_mode == _SPREAD_FROM_PYTHON:
+            return 2, code, 0, pf, pi
+        n = distance.shape[0] * 3
+        if spread_mode == _SPREAD_CONSTANT:
+            for i in range(n):
+                rec[_O_SPREAD + i] = sigma_static
+        else:
+            d_flat = distance.reshape(-1).copy()
+            v_flat = np.abs(vel).reshape(-1)
+            spread = np.empty(n)
+            _fuzzy_kernel(
+                d_flat, v_flat, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], fz[6], fz[7],
+                fz[8], fz[9], fz[10], spread,
+            )  # fmt: skip
+            _put3(rec, _O_SPREAD, spread)
+    vel = rec[_O_VEL : _O_VEL + 9].reshape((3, 3))
+    spread3 = rec[_O_SPREAD : _O_SPREAD + 9].reshape((3, 3))
+    comp_force, force, dev = _forces(
+        comp, obst, dist, normal, sigma_obstacle_m, spread3, cfg[_C_FLOOR], vel, cfg[_C_EPS],
+        cfg[_C_GAIN], cfg[_C_D2B : _C_D2B + 9].reshape((3, 3)), cfg[_C_NPU], cfg[_C_LIMIT],
+    )  # fmt: skip
+    _put3(rec, _O_CFORCE, comp_force)
+    _put3(rec, _O_FORCE, force)
+    _put3(rec, _O_DEVICE, dev)
+    min_d = math.inf
+    for i in range(dist.shape[0]):
+        min_d = min(min_d, dist[i])
+    rec[_O_MIN_D] = min_d
+    return 0, code, 0, pf, pi
+
+
+_requery_mask = compile_kernel(_requery_mask_py)
+_follow = compile_kernel(_follow_py)
+_motion = compile_kernel(_motion_py)
+_forces = compile_kernel(_forces_py)
+_put3 = compile_kernel(_put3_py)
+_fuzzy_kernel = loop_kernel()
+_step = compile_kernel(_step_py)
+
 _KERNELS: dict[str, Callable[..., Any]] = {}
-_KERNELS_TRIED = False
+_KERNELS_DONE = False
+_DUMMY_FUZZY: list[tuple[Any, ...]] = []
 
 
 def _kernels() -> dict[str, Callable[..., Any]]:
     """The compiled kernels (compiled and warmed on first call), or {} without numba."""
-    global _KERNELS_TRIED
-    if _KERNELS_TRIED:
-        return _KERNELS
-    _KERNELS_TRIED = True
-    if numba_module() is None:  # pragma: no cover - numba is a dependency
-        return _KERNELS
-    jit = compile_kernel
-    compiled: dict[str, Callable[..., Any]] = {
-        "follow": jit(_follow_py),
-        "moved": jit(_moved_py),
-        "motion": jit(_motion_py),
-        "forces": jit(_forces_py),
-    }
-    _warm(compiled)
-    _KERNELS.update(compiled)
+    global _KERNELS_DONE
+    if not _KERNELS_DONE:
+        _KERNELS_DONE = True
+        if numba_module() is not None:
+            _KERNELS.update(
+                requery_mask=_requery_mask,
+                follow=_follow,
+                motion=_motion,
+                forces=_forces,
+                step=_step,
+            )
+            _warm()
     return _KERNELS
 
 
-def _warm(k: dict[str, Callable[..., Any]]) -> None:
-    """Compile every signature the step uses (read-only and writable arrays)."""
-    seg = np.zeros((3, 2, 3))
-    seg_ro = seg.copy()
-    seg_ro.setflags(write=False)
-    ci = np.zeros(1, dtype=np.int64)
-    v1 = np.zeros(1)
-    v3 = np.zeros((1, 3))
-    c3 = np.zeros((3, 3))
-    for s in (seg, seg_ro):
-        k["moved"](s, seg)
-        k["follow"](s, seg, v1, ci, ci, v3, v3, v1, v3, v3, 1.0)
-        k["motion"](s, c3, c3, 1e-3, 0.02, True, ci, ci, v1, v3, v1, 0.1)
-    k["forces"](ci, ci, v1, v3, v1 + 0.03, c3 + 0.03, 1e-3, c3, 0.01, 1.0, np.eye(3), 2.0, 8.0)
+def _dummy_fuzzy_args() -> tuple[Any, ...]:
+    """Fuzzy kernel arguments of the right types, for sources that do not use them."""
+    if not _DUMMY_FUZZY:
+        _DUMMY_FUZZY.append(SpreadModel(RuleBase.default()).kernel_args)
+    return _DUMMY_FUZZY[0]
+
+
+def _warm() -> None:
+    """Run the compiled step through every phase once: compiles every signature it uses.
+
+    All of the step kernel's array arguments are read-only (the record is made
+    read-only as soon as a step returns it), so one signature serves every tick.
+    """
+    arm = ArmGeometry.default()
+    ctrl = Controller(arm, Scene("warm-up", (), 0.02), DeviceMapping(), StepConfig())
+    systems = SpreadSystems(SpreadModel(RuleBase.default()))
+    names = tuple(arm.components)
+    p = np.array([0.0, 0.0, 0.125])
+    for source in (
+        StaticSpread(0.02),
+        FuzzySpread(systems, names),
+        FuzzySpread(systems.with_override(names[0], "x", RuleBase.default()), names),
+    ):
+        state = ctrl.initial_state()
+        for _ in range(3):
+            _, state = ctrl.step(state, p, 1e-3, source)
+            _, state = ctrl.step(state, p, 1e-3, source, np.asarray(arm.q_home))
 
 
 class Controller:
@@ -535,18 +850,62 @@ class Controller:
     ) -> None:
         self.arm = arm
         self.scene = scene
-        self.mapping = mapping
+        self._mapping = mapping
         self.world = world if world is not None else CollisionWorld(scene)
-        self.sigma_obstacle_m = scene.sigma_obstacle_m
-        self.config = config
-        self.tau_obstacle_m = threshold(self.sigma_obstacle_m, config.delta_f)
+        self.sigma_obstacle_m = _frozen(np.array(scene.sigma_obstacle_m, dtype=np.float64))
+        self._config = config
+        self.tau_obstacle_m = _frozen(
+            np.array(threshold(self.sigma_obstacle_m, config.delta_f), dtype=np.float64)
+        )
         self._tau_max = float(self.tau_obstacle_m.max()) if self.tau_obstacle_m.size else 0.0
         self._sigma_k_max = (
             float(self.sigma_obstacle_m.max()) if self.sigma_obstacle_m.size else 0.0
         )
         self._n = len(arm.components)
         self._reach: dict[float, float] = {}
-        self._k = _kernels()
+        self._pack()
+        self._no_seg = _frozen(np.zeros((self._n, 2, 3)))
+        self._no_pf = _frozen(np.zeros((0, _PF_CACHE)))
+        self._no_pi = np.zeros((0, 2), dtype=np.int64)
+        self._no_pi.flags.writeable = False
+        self._no_c3 = _frozen(np.zeros((self._n, 3)))
+        self._specs: dict[int, tuple[SpreadSource, int, float, tuple[Any, ...]]] = {}
+        # The compiled path needs numba and C = 3 (the arm the kinematics kernels know).
+        self._k = _kernels() if self._n == 3 else {}
+
+    @property
+    def mapping(self) -> DeviceMapping:
+        """The device-to-base mapping (assigning one takes effect at the next step)."""
+        return self._mapping
+
+    @mapping.setter
+    def mapping(self, mapping: DeviceMapping) -> None:
+        self._mapping = mapping
+        self._pack()
+
+    @property
+    def config(self) -> StepConfig:
+        """The step's tunables (use :meth:`with_config` for new ones)."""
+        return self._config
+
+    def _pack(self) -> None:
+        """The constants the step kernel reads, packed (layout ``_C_*``), read-only."""
+        mapping, config = self._mapping, self._config
+        cfg = np.zeros(_C_SIZE)
+        cfg[_C_DEV : _C_DEV + 3] = mapping.device_centre_m
+        cfg[_C_BASE : _C_BASE + 3] = mapping.base_centre_m
+        cfg[_C_SCALE] = mapping.scale
+        cfg[_C_D2B : _C_D2B + 9] = np.asarray(mapping.device2base, dtype=np.float64).reshape(-1)
+        cfg[_C_REQUERY] = config.requery_m
+        cfg[_C_EARLY] = config.requery_early
+        cfg[_C_TAU_V] = config.velocity_tau_s
+        cfg[_C_DMAX] = config.d_max_m
+        cfg[_C_FLOOR] = config.force_floor
+        cfg[_C_EPS] = config.weight_floor_mps
+        cfg[_C_GAIN] = config.gain
+        cfg[_C_NPU] = config.newtons_per_unit
+        cfg[_C_LIMIT] = config.force_limit_n
+        self._cfg = _frozen(cfg)
 
     def with_config(self, config: StepConfig) -> Controller:
         """A controller sharing this one's world but with new tunables."""
@@ -555,7 +914,7 @@ class Controller:
     def initial_state(self, q_rad: FloatArray | None = None) -> ControlState:
         """The state before the first step: IK seeded at ``q_rad`` (home when None)."""
         q = np.asarray(self.arm.q_home if q_rad is None else q_rad, dtype=np.float64)
-        return ControlState(q_base_rad=q.copy(), velocity_mps=np.zeros((self._n, 3)))
+        return ControlState(q_base_rad=_frozen(q.copy()), velocity_mps=self._no_c3)
 
     def reach_m(self, source: SpreadSource) -> float:
         """How far to look for obstacles: far enough for the distance inputs and the forces.
@@ -576,69 +935,43 @@ class Controller:
             self._reach[key] = reach
         return reach
 
-    def proximity(
-        self, state: ControlState, pose: ArmPose, reach_m: float
-    ) -> tuple[Proximity, ProximityCache | None, bool]:
-        """Pairs within ``reach_m`` of ``pose``: followed from the cache or queried afresh.
+    def requery(
+        self, cache: ProximityCache | None, seg: FloatArray, mask: int, reach_m: float
+    ) -> ProximityCache:
+        """The cache with the components in ``mask`` queried afresh at ``seg`` (C, 2, 3).
 
-        Returns:
-            (pairs, the cache for the next step, True if FCL was queried).
+        Each re-queried component gets every pair within ``reach_m + requery_m`` of its
+        capsule now; the other components keep their cached pairs and query poses.
         """
-        seg = pose.segments_in_base
-        requery = self.config.requery_m
-        cache = state.cache
-        if requery <= 0.0:
-            return self.world.query(seg, pose.radii_m, reach_m), None, True
-        k = self._k
-        if cache is not None:
-            if k:
-                moved = float(k["moved"](seg, cache.segments_in_base))
-            else:
-                moved = float(np.abs(seg - cache.segments_in_base).max())
-            # Each coordinate moved <= `moved`, so a point moved <= sqrt(3) * moved.
-            if moved * 1.7320508075688772 <= requery:
-                return self._follow(cache, seg, reach_m), cache, False
-        wide = self.world.query(seg, pose.radii_m, reach_m + requery)
-        new_cache = ProximityCache(np.array(seg), wide, _witness_t(seg, wide))
-        if len(wide) and float(wide.signed_distance_m.max()) >= reach_m:
-            return self._follow(new_cache, seg, reach_m), new_cache, True
-        return wide, new_cache, True
+        n_c = self._n
+        sub = [c for c in range(n_c) if mask >> c & 1]
+        radii = self.arm._radii
+        wide = self.world.query(seg[sub], radii[sub], reach_m + self.config.requery_m)
+        if len(sub) < n_c:
+            wide = replace(wide, component=np.asarray(sub, dtype=np.int64)[wide.component])
+        t_new = _witness_t(seg, wide)
+        if cache is None or len(sub) == n_c:
+            return ProximityCache(seg, wide, t_new)
+        old = cache.proximity
+        keep = np.flatnonzero(((mask >> old.component) & 1) == 0)
+        comp = np.concatenate([old.component[keep], wide.component])
+        order = np.argsort(comp, kind="stable")
 
-    def _follow(self, cache: ProximityCache, seg: FloatArray, reach_m: float) -> Proximity:
-        """:func:`follow`, through the compiled kernel when there is one."""
-        prox = cache.proximity
-        if not self._k:
-            return follow(cache, seg, reach_m)
-        if len(prox) == 0:
-            return prox
-        return Proximity(
-            *self._k["follow"](
-                seg,
-                cache.segments_in_base,
-                cache.witness_t,
-                prox.component,
-                prox.obstacle,
-                prox.p_component,
-                prox.p_obstacle,
-                prox.signed_distance_m,
-                prox.separation,
-                prox.normal,
-                reach_m,
-            )
+        def pick(a: NDArray[Any], b: NDArray[Any]) -> NDArray[Any]:
+            return np.concatenate([a[keep], b])[order]
+
+        merged = Proximity(
+            component=comp[order],
+            obstacle=pick(old.obstacle, wide.obstacle),
+            p_component=pick(old.p_component, wide.p_component),
+            p_obstacle=pick(old.p_obstacle, wide.p_obstacle),
+            signed_distance_m=pick(old.signed_distance_m, wide.signed_distance_m),
+            separation=pick(old.separation, wide.separation),
+            normal=pick(old.normal, wide.normal),
         )
-
-    def _motion(
-        self, state: ControlState, seg: FloatArray, dt_s: float
-    ) -> tuple[FloatArray, FloatArray]:
-        """(C, 3) component centres (segment midpoints) and low-passed velocities, m/s."""
-        # Velocities from consecutive predictions (t -> t+1), low-passed: differencing
-        # the lagging measured pose against the prediction would give spurious speeds.
-        centres = 0.5 * (seg[:, 0, :] + seg[:, 1, :])
-        if state.centres_in_base is None or dt_s <= 0.0:
-            return centres, state.velocity_mps
-        raw = (centres - state.centres_in_base) / dt_s
-        alpha = dt_s / (self.config.velocity_tau_s + dt_s)
-        return centres, state.velocity_mps + alpha * (raw - state.velocity_mps)
+        segs = np.array(cache.segments_in_base)
+        segs[sub] = seg[sub]
+        return ProximityCache(segs, merged, pick(cache.witness_t, t_new))
 
     def step(
         self,
@@ -661,74 +994,153 @@ class Controller:
 
         Returns:
             The step's record and the state for the next step.
+
+        Raises:
+            ValueError: ``p_in_device`` is not 3 finite numbers.
         """
+        if self._k:
+            return self._step_compiled(state, p_in_device, dt_s, source, q_measured_rad)
+        return self._step_reference(state, p_in_device, dt_s, source, q_measured_rad)
+
+    def _spec(self, source: SpreadSource) -> tuple[int, float, tuple[Any, ...]]:
+        """The step kernel's spread arguments for ``source`` (remembered per source)."""
+        entry = self._specs.get(id(source))
+        if entry is None or entry[0] is not source:
+            get = getattr(source, "kernel_spec", None)
+            mode, sigma, fz = get() if get is not None else (_SPREAD_FROM_PYTHON, 0.0, None)
+            if len(self._specs) > 64:
+                self._specs.clear()
+            entry = (source, int(mode), float(sigma), _dummy_fuzzy_args() if fz is None else fz)
+            self._specs[id(source)] = entry
+        return entry[1], entry[2], entry[3]
+
+    def _step_compiled(
+        self,
+        state: ControlState,
+        p_in_device: FloatArray,
+        dt_s: float,
+        source: SpreadSource,
+        q_measured_rad: FloatArray | None,
+    ) -> tuple[StepResult, ControlState]:
+        """:meth:`step` through the step kernel (one call on most ticks)."""
+        p = p_in_device
+        if len(p) != 3:
+            raise ValueError(f"p_in_device: must be 3 numbers, got {p!r}")
+        px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+            raise ValueError(f"p_in_device: must be finite, got {p!r}")
+        q_base = state.q_base_rad if q_measured_rad is None else q_measured_rad
+        hint = float(q_base[0])
+        if not math.isfinite(hint):
+            raise ValueError(f"q_hint_rad: yaw must be finite, got {hint}")
+        mode, sigma, fz = self._spec(source)
+        reach = self.reach_m(source)
+        cache = state.cache
+        prev = state.centres_in_base
+        rec = np.empty(_O_SIZE)
+        args = (
+            px, py, pz, True, hint, self._cfg, self.arm.packed,
+            self._no_seg if cache is None else cache.segments_in_base,
+            self._no_pf if cache is None else cache._pf,
+            self._no_pi if cache is None else cache._pi,
+            cache is not None, reach,
+            self._no_c3 if prev is None else prev, state.velocity_mps, prev is not None,
+            float(dt_s), self.tau_obstacle_m, self.sigma_obstacle_m, mode, sigma, fz, rec,
+        )  # fmt: skip
+        status, code, mask, pf, pi = _step(0, *args)
+        queried = status == 1
+        if queried:
+            seg = rec[_O_SEG : _O_SEG + 18].reshape(3, 2, 3)
+            cache = self.requery(cache, seg, mask, reach)
+            args = (*args[:7], cache.segments_in_base, cache._pf, cache._pi, True, *args[11:])
+            status, _, _, pf, pi = _step(1, *args)
+        if status == 2:
+            spread = source.spreads(
+                rec[_O_DIST : _O_DIST + 9].reshape(3, 3),
+                np.abs(rec[_O_VEL : _O_VEL + 9].reshape(3, 3)),
+            )
+            rec[_O_SPREAD : _O_SPREAD + 9] = np.asarray(spread, dtype=np.float64).reshape(-1)
+            _step(2, *args)
+        pf.flags.writeable = False
+        pi.flags.writeable = False
+        result = StepResult(rec, code, pf, pi, self.arm, queried)
+        next_state = ControlState(
+            q_base_rad=rec[_O_IK : _O_IK + 3],
+            centres_in_base=rec[_O_CENTRES : _O_CENTRES + 9].reshape(3, 3),
+            velocity_mps=rec[_O_VEL : _O_VEL + 9].reshape(3, 3),
+            cache=cache,
+        )
+        return result, next_state
+
+    def _step_reference(
+        self,
+        state: ControlState,
+        p_in_device: FloatArray,
+        dt_s: float,
+        source: SpreadSource,
+        q_measured_rad: FloatArray | None,
+    ) -> tuple[StepResult, ControlState]:
+        """:meth:`step` with numpy and core.forces (the reference the kernels are tested on)."""
         cfg = self.config
         q_base = state.q_base_rad if q_measured_rad is None else q_measured_rad
         target = self.mapping.to_base(p_in_device)
         ik = inverse(self.arm, target, q_hint_rad=q_base)
         pose = forward(self.arm, ik.q_rad)
         seg = pose.segments_in_base
-
-        prox, cache, queried = self.proximity(state, pose, self.reach_m(source))
-        k = self._k
-        if k:
-            prev = state.centres_in_base
-            centres, velocity, distance = k["motion"](
-                seg,
-                state.velocity_mps if prev is None else prev,  # unused when None
-                state.velocity_mps,
-                dt_s,
-                cfg.velocity_tau_s,
-                prev is not None,
-                prox.component,
-                prox.obstacle,
-                prox.signed_distance_m,
-                prox.normal,
-                self.tau_obstacle_m,
-                cfg.d_max_m,
-            )
-            spread = source.spreads(distance, np.abs(velocity))
-            comp_force, force_base, device_force = k["forces"](
-                prox.component,
-                prox.obstacle,
-                prox.signed_distance_m,
-                prox.normal,
-                self.sigma_obstacle_m,
-                spread,
-                cfg.force_floor,
-                velocity,
-                cfg.weight_floor_mps,
-                cfg.gain,
-                self.mapping.device2base,
-                cfg.newtons_per_unit,
-                cfg.force_limit_n,
-            )
-        else:
-            centres, velocity = self._motion(state, seg, dt_s)
-            distance = axis_distances(prox, self.tau_obstacle_m, self._n, cfg.d_max_m)
-            spread = source.spreads(distance, np.abs(velocity))
-            comp_force = component_forces(prox, self.sigma_obstacle_m, spread, cfg.force_floor)
-            force_base = aggregate(comp_force, velocity, cfg.weight_floor_mps, cfg.gain)
-            device_force = to_device(
-                force_base, self.mapping.device2base, cfg.newtons_per_unit, cfg.force_limit_n
-            )
-        min_d = float(prox.signed_distance_m.min()) if len(prox) else float("inf")
-        result = StepResult(
-            target_in_base=target,
-            ik=ik,
-            pose=pose,
-            proximity=prox,
-            distance_m=distance,
-            velocity_mps=velocity,
-            spread_m=spread,
-            component_force=comp_force,
-            force_in_base=force_base,
-            device_force_n=device_force,
-            in_contact=min_d <= 0.0,
-            min_distance_m=min_d,
-            queried=queried,
+        reach = self.reach_m(source)
+        cache = state.cache
+        mask = _requery_mask_py(
+            seg,
+            self._no_seg if cache is None else cache.segments_in_base,
+            cache is not None,
+            cfg.requery_m,
+            cfg.requery_early,
         )
+        if mask:
+            cache = self.requery(cache, seg, mask, reach)
+        assert cache is not None
+        prox = follow(cache, seg, reach)
+        centres = 0.5 * (seg[:, 0, :] + seg[:, 1, :])
+        velocity = state.velocity_mps
+        if state.centres_in_base is not None and dt_s > 0.0:
+            # Velocities from consecutive predictions (t -> t+1), low-passed: differencing
+            # the lagging measured pose against the prediction would give spurious speeds.
+            raw = (centres - state.centres_in_base) / dt_s
+            alpha = dt_s / (cfg.velocity_tau_s + dt_s)
+            velocity = velocity + alpha * (raw - velocity)
+        distance = axis_distances(prox, self.tau_obstacle_m, self._n, cfg.d_max_m)
+        spread = source.spreads(distance, np.abs(velocity))
+        comp_force = component_forces(prox, self.sigma_obstacle_m, spread, cfg.force_floor)
+        force_base = aggregate(comp_force, velocity, cfg.weight_floor_mps, cfg.gain)
+        device_force = to_device(
+            force_base, self.mapping.device2base, cfg.newtons_per_unit, cfg.force_limit_n
+        )
+        rec = np.empty(_O_SIZE)
+        rec[_O_TARGET : _O_TARGET + 3] = target
+        rec[_O_IK : _O_IK + 3] = ik.q_rad
+        rec[_O_IK + 3 : _O_IK + 6] = ik.p_reached_in_base
+        rec[_O_IK + 6] = ik.error_m
+        rec[_O_POSE : _O_POSE + 12] = pose.joints_in_base.reshape(-1)
+        rec[_O_SEG : _O_SEG + 18] = seg.reshape(-1)
+        rec[_O_POSE + 30 : _O_POSE + 33] = pose.q_rad
+        for at, a in (
+            (_O_CENTRES, centres),
+            (_O_VEL, velocity),
+            (_O_DIST, distance),
+            (_O_SPREAD, spread),
+            (_O_CFORCE, comp_force),
+        ):
+            rec[at : at + 9] = np.asarray(a, dtype=np.float64).reshape(-1)
+        rec[_O_FORCE : _O_FORCE + 3] = force_base
+        rec[_O_DEVICE : _O_DEVICE + 3] = device_force
+        rec[_O_MIN_D] = float(prox.signed_distance_m.min()) if len(prox) else math.inf
+        pf, pi = _pack_pairs(prox, None)
+        result = StepResult(rec, 0 if ik.reachable else 1, pf, pi, self.arm, bool(mask))
+        result._ik, result._pose = ik, pose  # the reference's own records
         next_state = ControlState(
-            q_base_rad=ik.q_rad, centres_in_base=centres, velocity_mps=velocity, cache=cache
+            q_base_rad=rec[_O_IK : _O_IK + 3],
+            centres_in_base=rec[_O_CENTRES : _O_CENTRES + 9].reshape(3, 3),
+            velocity_mps=rec[_O_VEL : _O_VEL + 9].reshape(3, 3),
+            cache=cache,
         )
         return result, next_state

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from app.assemble import Settings, assemble
 from core.forces import aggregate, axis_distances, component_forces, to_device
+from core.fuzzy import RuleBase
 from core.geometry import (
     CollisionWorld,
     Proximity,
@@ -25,7 +26,15 @@ from core.geometry import (
     segment_quat_wxyz,
     segment_rotation,
 )
-from core.step import Controller, ProximityCache, _kernels, _witness_t, follow
+from core.step import (
+    Controller,
+    FuzzySpread,
+    ProximityCache,
+    _kernels,
+    _unpack_pairs,
+    _witness_t,
+    follow,
+)
 
 FIELDS = ("distance_m", "velocity_mps", "spread_m", "component_force", "force_in_base")
 
@@ -52,26 +61,28 @@ def test_kernels_match_the_reference_functions(seed: int) -> None:
     seg = seg_old + rng.normal(scale=2e-3, size=(3, 2, 3))
     cache = ProximityCache(seg_old, prox, _witness_t(seg_old, prox))
     ref = follow(cache, seg, 0.1)
-    got = Proximity(
-        *k["follow"](
-            seg,
-            seg_old,
-            cache.witness_t,
-            prox.component,
-            prox.obstacle,
-            prox.p_component,
-            prox.p_obstacle,
-            prox.signed_distance_m,
-            prox.separation,
-            prox.normal,
-            0.1,
-        )
-    )
+    got = _unpack_pairs(*k["follow"](seg, cache.segments_in_base, cache._pf, cache._pi, 0.1))
     assert got.component.tolist() == ref.component.tolist()
     assert got.obstacle.tolist() == ref.obstacle.tolist()
     for f in ("p_component", "p_obstacle", "signed_distance_m", "separation", "normal"):
         np.testing.assert_allclose(getattr(got, f), getattr(ref, f), rtol=0, atol=1e-15)
-    assert k["moved"](seg, seg_old) == float(np.abs(seg - seg_old).max())
+
+    # The re-query decision: every component past requery_m, else the one that moved
+    # most past early * requery_m, else none.
+    moved = np.abs(seg - seg_old).max(axis=(1, 2)) * np.sqrt(3.0)
+    for requery, early in ((2e-3, 0.75), (4e-3, 0.5), (1e-2, 1.0), (0.0, 0.75)):
+        over = np.flatnonzero(moved > requery)
+        soon = np.flatnonzero(moved > early * requery)
+        if requery <= 0.0:
+            want = 7
+        elif over.size:
+            want = int(sum(1 << int(c) for c in over))
+        elif soon.size:
+            want = 1 << int(soon[np.argmax(moved[soon])])
+        else:
+            want = 0
+        assert k["requery_mask"](seg, seg_old, True, requery, early) == want
+        assert k["requery_mask"](seg, seg_old, False, requery, early) == 7
 
     tau = rng.uniform(0.0, 0.03, size=4)
     sigma = rng.uniform(0.005, 0.05, size=4)
@@ -130,8 +141,12 @@ def test_no_pairs_and_no_previous_step() -> None:
     np.testing.assert_array_equal(dev, np.zeros(3))
 
 
-@pytest.mark.parametrize("requery_m", [0.0, 2e-3])
-def test_fast_step_matches_numpy_step_on_the_corridor(requery_m: float) -> None:
+@pytest.mark.parametrize(
+    ("requery_m", "method"),
+    [(0.0, "dynamic"), (2e-3, "dynamic"), (2e-3, "static"), (2e-3, "override")],
+)
+def test_fast_step_matches_numpy_step_on_the_corridor(requery_m: float, method: str) -> None:
+    # "override": a per-component rule base, so the spreads come from Python mid-step.
     asm = assemble(Settings())
     cfg = replace(asm.settings.step, requery_m=requery_m)
     fast = asm.controller.with_config(cfg)
@@ -140,7 +155,17 @@ def test_fast_step_matches_numpy_step_on_the_corridor(requery_m: float) -> None:
     # Own worlds: FCL's GJK answers depend on a world's query history at the ~1e-6 m
     # level, so a shared world would not give the two paths the same geometry.
     slow.world = CollisionWorld(asm.scene)
-    source = asm.source("dynamic")
+    if method == "override":
+        base = asm.source("dynamic")
+        assert isinstance(base, FuzzySpread)
+        d = base.systems.default.rule_base.to_dict()
+        d["spread"]["terms"]["high"]["mean"] = 0.03  # a narrower field for the gripper's x
+        low = RuleBase.from_dict(d)
+        source: object = FuzzySpread(
+            base.systems.with_override("gripper", "x", low), base.component_names
+        )
+    else:
+        source = asm.source(method)
     s_fast, s_slow = fast.initial_state(), slow.initial_state()
     centre = np.array([0.0, 0.0, 0.125])
     queried = 0

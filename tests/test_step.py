@@ -117,7 +117,8 @@ def test_measured_angles_seed_the_inverse_kinematics() -> None:
 def test_cache_follows_exact_query_closely() -> None:
     scene = Scene.builtin("corridor")
     exact = controller(scene, requery_m=0.0)
-    cached = controller(scene)
+    # Without early re-queries, so that the count below is of whole-arm follows.
+    cached = controller(scene, requery_early=1.0)
     src = StaticSpread(0.02)
     se, sc = exact.initial_state(), cached.initial_state()
     mapping = DeviceMapping.from_dict(scene.task["mapping"])  # type: ignore[index]
@@ -135,7 +136,9 @@ def test_cache_follows_exact_query_closely() -> None:
         # Worst case where a witness point slides from a face onto a box edge (first order).
         assert err <= 0.25
         assert rc.min_distance_m == pytest.approx(re.min_distance_m, abs=2e-4)
-    assert n_follow > 200  # the cache really was used
+    # The cache really was used: ticks on which no component was queried (each queries
+    # on its own once it has moved 2 mm; here they move ~0.7 mm per tick).
+    assert n_follow > 150
     assert float(np.mean(errors)) < 0.02
 
 
