@@ -39,20 +39,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from drivers import nxt_kernels as nk
 from drivers.nxt_protocol import (
     ALL_PORTS,
-    MODE_BRAKE,
-    MODE_ON,
-    MODE_REGULATED,
     PORT_NAMES,
     PORTS,
     REG_IDLE,
-    REG_SPEED,
-    REG_SYNC,
     RUN_IDLE,
-    RUN_RAMP_DOWN,
-    RUN_RAMP_UP,
-    RUN_RUNNING,
     OutputState,
     OutputStateReply,
     ProtocolError,
@@ -60,9 +53,9 @@ from drivers.nxt_protocol import (
 )
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 JOINT_NAMES = ("yaw", "shoulder", "elbow")
-_SUBSTEP_S = 1e-3
 
 
 class MotorMapError(ValueError):
@@ -249,26 +242,6 @@ class MotorParams:
         return self.no_load_rpm * 6.0
 
 
-@dataclass
-class _Motor:
-    """State of one motor: settings as the firmware holds them, plus physics."""
-
-    state: OutputState
-    angle_deg: float = 0.0  # shaft angle since power-on, continuous
-    speed_dps: float = 0.0
-    tacho_ref: int = 0
-    block_ref: int = 0
-    rotation_ref: int = 0
-    move_start_deg: float = 0.0  # where the current tacho-limited move started
-    ramp_elapsed_s: float = 0.0
-    low_deg: float = -math.inf  # hard stops in motor degrees since power-on
-    high_deg: float = math.inf
-
-    def encoder(self) -> int:
-        # The encoder counts whole degrees; floor keeps the count monotonic in angle.
-        return math.floor(self.angle_deg + 1e-9)
-
-
 def _idle_state(port: int) -> OutputState:
     return OutputState(port, 0, 0, REG_IDLE, 0, RUN_IDLE, 0)
 
@@ -282,26 +255,44 @@ class NxtMotorModel:
     :class:`~drivers.nxt_protocol.ProtocolError` (a ``ValueError`` carrying
     the status code a brick would answer) without changing any state.
 
+    The motors' state lives in small arrays (layout in :mod:`drivers.nxt_kernels`)
+    that the compiled physics kernel advances; the OutputState of each port is
+    kept as a view rebuilt from them when the physics changed it.
+
     Attributes:
         motor_map: joint ↔ motor mapping and hard stops.
         params: physical constants.
         battery_mv: battery voltage, millivolts (scales the unregulated speed).
+        t_s: simulated time, seconds.
     """
 
     motor_map: MotorMap = field(default_factory=MotorMap.default)
     params: MotorParams = field(default_factory=MotorParams)
     battery_mv: int = 9000
     t_s: float = 0.0
-    _motors: list[_Motor] = field(init=False, repr=False)
+    _mf: FloatArray = field(init=False, repr=False)
+    _mi: IntArray = field(init=False, repr=False)
+    _mp: FloatArray = field(init=False, repr=False)
+    _views: list[OutputState | None] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not 0 <= self.battery_mv <= 0xFFFF:
             raise ProtocolError(f"battery_mv: {self.battery_mv} outside [0, 65535]")
-        self._motors = [_Motor(_idle_state(p)) for p in PORTS]
+        self._mf = np.zeros((3, nk.MF_SIZE), dtype=np.float64)
+        self._mi = np.zeros((3, nk.MI_SIZE), dtype=np.int64)
+        self._mp = np.zeros(nk.P_SIZE, dtype=np.float64)
+        self._mf[:, nk.M_LOW] = -math.inf
+        self._mf[:, nk.M_HIGH] = math.inf
+        self._views = [None, None, None]
+        for p in PORTS:
+            self._write_state(_idle_state(p))
         for j in self.motor_map.joints:
-            m = self._motors[j.port_index]
             a, b = j.motor_deg(j.limits_rad[0]), j.motor_deg(j.limits_rad[1])
-            m.low_deg, m.high_deg = min(a, b), max(a, b)
+            self._mf[j.port_index, nk.M_LOW] = min(a, b)
+            self._mf[j.port_index, nk.M_HIGH] = max(a, b)
+        self.sync_params()
+        # Compile (or load from numba's cache) now, never inside the loop.
+        nk.advance_motors(self._mf, self._mi, self._mp, 0.0)
 
     # ------------------------------------------------------------ commands
 
@@ -310,176 +301,118 @@ class NxtMotorModel:
         state.validate()
         ports = PORTS if state.port == ALL_PORTS else (state.port,)
         for p in ports:
-            m = self._motors[p]
-            m.state = replace(state, port=p)
+            self._write_state(replace(state, port=p))
             # A limited move counts from where the command finds the motor.
-            m.move_start_deg = m.angle_deg
-            m.ramp_elapsed_s = 0.0
+            self._mf[p, nk.M_MOVE_START] = self._mf[p, nk.M_ANGLE]
+            self._mf[p, nk.M_RAMP_ELAPSED] = 0.0
 
     def get_output_state(self, port: int) -> OutputStateReply:
         """The GETOUTPUTSTATE content for ``port`` (0..2)."""
-        m = self._motor(port)
-        enc = m.encoder()
+        self._check_port(port)
+        enc = self._encoder(port)
+        mi = self._mi[port]
         return OutputStateReply(
-            Status.SUCCESS, m.state, enc - m.tacho_ref, enc - m.block_ref, enc - m.rotation_ref
+            Status.SUCCESS,
+            self._state(port),
+            enc - int(mi[nk.M_TACHO_REF]),
+            enc - int(mi[nk.M_BLOCK_REF]),
+            enc - int(mi[nk.M_ROT_REF]),
         )
 
     def reset_motor_position(self, port: int, relative: bool) -> None:
         """RESETMOTORPOSITION: relative resets ``block_tacho_count``, absolute the others."""
-        m = self._motor(port)
-        enc = m.encoder()
+        self._check_port(port)
+        enc = self._encoder(port)
         if relative:
-            m.block_ref = enc
+            self._mi[port, nk.M_BLOCK_REF] = enc
         else:
-            m.rotation_ref = enc
-            m.tacho_ref = enc
+            self._mi[port, nk.M_ROT_REF] = enc
+            self._mi[port, nk.M_TACHO_REF] = enc
 
-    def _motor(self, port: int) -> _Motor:
+    def _check_port(self, port: int) -> None:
         if port not in PORTS:
             raise ProtocolError(f"port: {port} is not 0, 1 or 2", Status.BAD_PORT)
-        return self._motors[port]
+
+    def _encoder(self, port: int) -> int:
+        # The encoder counts whole degrees; floor keeps the count monotonic in angle.
+        return math.floor(float(self._mf[port, nk.M_ANGLE]) + 1e-9)
+
+    def _write_state(self, s: OutputState) -> None:
+        row = self._mi[s.port]
+        row[nk.M_POWER] = s.power
+        row[nk.M_MODE] = s.mode
+        row[nk.M_REG] = s.regulation_mode
+        row[nk.M_TURN] = s.turn_ratio
+        row[nk.M_RUN] = s.run_state
+        row[nk.M_LIMIT] = s.tacho_limit
+        self._views[s.port] = s
+
+    def _state(self, port: int) -> OutputState:
+        view = self._views[port]
+        if view is None:
+            power, mode, reg, turn, run, limit = self._mi[port, : nk.M_LIMIT + 1].tolist()
+            view = OutputState(port, power, mode, reg, turn, run, limit)
+            self._views[port] = view
+        return view
+
+    # ------------------------------------------------------------ kernel access
+
+    def kernel_arrays(self) -> tuple[FloatArray, IntArray, FloatArray]:
+        """The state arrays ``(mf, mi, mp)`` the compiled kernels advance in place.
+
+        Layouts are in :mod:`drivers.nxt_kernels`. Whoever writes them (the
+        simulated arm's kernel) calls :meth:`states_changed` afterwards and keeps
+        ``t_s`` up to date; :meth:`sync_params` refreshes ``mp`` from ``params``
+        and ``battery_mv``.
+        """
+        return self._mf, self._mi, self._mp
+
+    def states_changed(self) -> None:
+        """Forget the OutputState views: the arrays were changed from outside."""
+        self._views = [None, None, None]
+
+    def sync_params(self) -> None:
+        """Copy ``params`` and ``battery_mv`` into the kernels' parameter array."""
+        p, mp = self.params, self._mp
+        mp[nk.P_NO_LOAD_RPM] = p.no_load_rpm
+        mp[nk.P_NOMINAL_MV] = p.nominal_mv
+        mp[nk.P_TAU] = p.tau_s
+        mp[nk.P_TAU_BRAKE] = p.tau_brake_s
+        mp[nk.P_TAU_COAST] = p.tau_coast_s
+        mp[nk.P_DEAD_BAND] = p.dead_band_power
+        mp[nk.P_RAMP_TIME] = p.ramp_time_s
+        mp[nk.P_BATTERY_MV] = self.battery_mv
 
     # ------------------------------------------------------------ truth, for tests and views
 
     def motor_angle_deg(self, port: int) -> float:
         """True (unquantised) shaft angle of ``port`` since power-on, motor degrees."""
-        return self._motor(port).angle_deg
+        self._check_port(port)
+        return float(self._mf[port, nk.M_ANGLE])
 
     def motor_speed_dps(self, port: int) -> float:
         """True shaft speed of ``port``, motor degrees per second."""
-        return self._motor(port).speed_dps
+        self._check_port(port)
+        return float(self._mf[port, nk.M_SPEED])
 
     def joint_angles_rad(self) -> FloatArray:
         """(3,) true joint angles (yaw, shoulder, elbow), radians."""
-        return np.array(
-            [j.joint_rad(self._motors[j.port_index].angle_deg) for j in self.motor_map.joints]
-        )
+        angles = self._mf[:, nk.M_ANGLE].tolist()
+        return np.array([j.joint_rad(angles[j.port_index]) for j in self.motor_map.joints])
 
     # ------------------------------------------------------------ physics
 
     def advance(self, dt_s: float) -> None:
-        """Move simulated time forward by ``dt_s`` seconds (≥ 0)."""
+        """Move simulated time forward by ``dt_s`` seconds (≥ 0) in 1 ms physics sub-steps."""
         if not (math.isfinite(dt_s) and dt_s >= 0.0):
             raise ValueError(f"dt_s: {dt_s} must be finite and >= 0")
-        remaining = dt_s
-        motors, step = self._motors, self._step_motor
-        while remaining > 1e-12:
-            h = min(_SUBSTEP_S, remaining)
-            for m in motors:
-                step(m, h)
-            remaining -= h
+        self.sync_params()
+        changed = nk.advance_motors(self._mf, self._mi, self._mp, float(dt_s))
+        if changed:
+            for p in PORTS:
+                if changed >> p & 1:
+                    self._views[p] = None
         self.t_s += dt_s
-
-    def _full_speed_dps(self) -> float:
-        return self.params.no_load_dps * self.battery_mv / self.params.nominal_mv
-
-    def _drive(self, m: _Motor, h: float) -> tuple[float, float, bool]:
-        """(commanded speed dps, time constant s, coasting) for this sub-step."""
-        p = self.params
-        s = m.state
-        braking = bool(s.mode & MODE_BRAKE)
-        on = bool(s.mode & MODE_ON) and s.run_state != RUN_IDLE
-        if not on:
-            return 0.0, (p.tau_brake_s if braking else p.tau_coast_s), not braking
-        power = float(s.power)
-        fraction = self._ramp_fraction(m, h)
-        if fraction is not None:
-            power *= fraction
-        regulated = bool(s.mode & MODE_REGULATED) and s.regulation_mode in (REG_SPEED, REG_SYNC)
-        full = self._full_speed_dps()
-        if regulated:
-            # The firmware's speed loop holds power% of nominal full speed.
-            target = power / 100.0 * p.no_load_dps
-            target = max(-full, min(full, target))
-        else:
-            mag = max(0.0, abs(power) - p.dead_band_power) / (100.0 - p.dead_band_power)
-            target = math.copysign(mag * full, power)
-        if power == 0.0 and braking:
-            return 0.0, p.tau_brake_s, False
-        return target, p.tau_s, not braking
-
-    def _ramp_fraction(self, m: _Motor, h: float) -> float | None:
-        s = m.state
-        if s.run_state not in (RUN_RAMP_UP, RUN_RAMP_DOWN):
-            return None
-        m.ramp_elapsed_s += h
-        if s.tacho_limit > 0:
-            progress = min(1.0, abs(m.angle_deg - m.move_start_deg) / s.tacho_limit)
-        else:
-            progress = min(1.0, m.ramp_elapsed_s / self.params.ramp_time_s)
-        if s.run_state == RUN_RAMP_UP:
-            # Start at a tenth of the power, or friction would never let it move.
-            return 0.1 + 0.9 * progress
-        return 1.0 - progress
-
-    def _step_motor(self, m: _Motor, h: float) -> None:
-        # The hot spot of a headless run: _drive and _check_limit's common case are
-        # inlined here with their exact arithmetic (the same floats, in the same order).
-        p = self.params
-        s = m.state
-        mode = s.mode
-        braking = bool(mode & MODE_BRAKE)
-        run_state = s.run_state
-        if not (mode & MODE_ON) or run_state == RUN_IDLE:
-            target, tau, coasting = 0.0, (p.tau_brake_s if braking else p.tau_coast_s), not braking
-        else:
-            power = float(s.power)
-            if run_state in (RUN_RAMP_UP, RUN_RAMP_DOWN):
-                fraction = self._ramp_fraction(m, h)
-                if fraction is not None:
-                    power *= fraction
-            full = p.no_load_rpm * 6.0 * self.battery_mv / p.nominal_mv
-            if mode & MODE_REGULATED and s.regulation_mode in (REG_SPEED, REG_SYNC):
-                # The firmware's speed loop holds power% of nominal full speed.
-                target = power / 100.0 * (p.no_load_rpm * 6.0)
-                target = max(-full, min(full, target))
-            else:
-                mag = max(0.0, abs(power) - p.dead_band_power) / (100.0 - p.dead_band_power)
-                target = math.copysign(mag * full, power)
-            if power == 0.0 and braking:
-                target, tau, coasting = 0.0, p.tau_brake_s, False
-            else:
-                tau, coasting = p.tau_s, not braking
-        w = m.speed_dps
-        if coasting and (target == 0.0 or (w * target >= 0.0 and abs(w) > abs(target))):
-            # No brake in the PWM off phase: slowing down is friction only.
-            tau = self.params.tau_coast_s
-        if w == 0.0 and target == 0.0:
-            return
-        decay = math.exp(-h / tau)
-        w_new = target + (w - target) * decay
-        m.angle_deg += target * h + (w - target) * tau * (1.0 - decay)
-        m.speed_dps = w_new
-        if abs(m.speed_dps) < 1e-6 and target == 0.0:
-            m.speed_dps = 0.0
-        # Hard stops: the joint stops dead; the motor stalls while pushing.
-        if m.angle_deg > m.high_deg:
-            m.angle_deg = m.high_deg
-            m.speed_dps = min(0.0, m.speed_dps)
-        elif m.angle_deg < m.low_deg:
-            m.angle_deg = m.low_deg
-            m.speed_dps = max(0.0, m.speed_dps)
-        s = m.state
-        if s.tacho_limit == 0 and s.run_state == RUN_RUNNING:
-            return  # what _check_limit does in this (the servo's) case: nothing
-        self._check_limit(m)
-
-    def _check_limit(self, m: _Motor) -> None:
-        s = m.state
-        if s.tacho_limit == 0 or s.run_state == RUN_IDLE:
-            if s.run_state == RUN_RAMP_UP and s.tacho_limit == 0:
-                if m.ramp_elapsed_s >= self.params.ramp_time_s:
-                    m.state = replace(s, run_state=RUN_RUNNING)
-            elif s.run_state == RUN_RAMP_DOWN and m.ramp_elapsed_s >= self.params.ramp_time_s:
-                m.state = replace(s, power=0, run_state=RUN_IDLE)
-            return
-        if abs(m.angle_deg - m.move_start_deg) < s.tacho_limit:
-            return
-        if s.run_state == RUN_RAMP_UP:
-            # Ramp done: keep running at the set power with no further limit.
-            m.state = replace(s, run_state=RUN_RUNNING, tacho_limit=0)
-        else:
-            m.state = replace(s, power=0, run_state=RUN_IDLE)
 
 
 def joint_counts(motor_map: MotorMap, counts: Sequence[int]) -> FloatArray:

@@ -1,8 +1,10 @@
 """The simulated NXT arm: :class:`drivers.base.ArmDevice` on simulated time.
 
 The motors are :class:`drivers.nxt_model.NxtMotorModel`; the host side is the
-same :class:`drivers.nxt_arm.JointServo` the real driver runs, ticking at the
-link's rate. The link is modelled by two delays (a
+law of :class:`drivers.nxt_arm.JointServo`, the one the real driver runs, ticking
+at the link's rate (compiled, with the events and the motor physics, into
+:func:`drivers.nxt_kernels.advance_arm`; the tests hold it to JointServo's floats).
+The link is modelled by two delays (a
 :class:`~drivers.nxt_arm.LinkProfile`):
 
 - measurement latency: a tick's tachos were sampled on the brick
@@ -18,13 +20,13 @@ no randomness, so runs are repeatable.
 
 from __future__ import annotations
 
-import heapq
 import math
-from dataclasses import dataclass, field
 
+import numpy as np
+
+from drivers import nxt_kernels as nk
 from drivers.base import ArmReading, DeviceInfo, FloatArray, LinkState
 from drivers.nxt_arm import (
-    JointServo,
     LinkProfile,
     MotorCommand,
     ServoGains,
@@ -41,9 +43,6 @@ from drivers.nxt_protocol import (
     OutputState,
 )
 
-# Event kinds, in the order they run when they fall on the same instant.
-_APPLY, _SAMPLE, _TICK = 0, 1, 2
-
 
 def command_to_state(port: int, cmd: MotorCommand) -> OutputState:
     """The SETOUTPUTSTATE that nxt-python's ``run`` / ``brake`` send for a servo command."""
@@ -55,16 +54,14 @@ def command_to_state(port: int, cmd: MotorCommand) -> OutputState:
     return OutputState(port, cmd.power, mode, REG_SPEED, 0, RUN_RUNNING, 0)
 
 
-@dataclass(order=True)
-class _Event:
-    t_s: float
-    kind: int
-    seq: int
-    payload: object = field(compare=False, default=None)
-
-
 class SimArm:
     """A simulated NXT arm servoed by the host law over a modelled link.
+
+    The events (tacho samples, servo ticks, delayed commands) and the motors
+    between them run in one compiled call per :meth:`read` / :meth:`set_target`
+    (:func:`drivers.nxt_kernels.advance_arm`); its servo law is
+    :class:`drivers.nxt_arm.JointServo`'s, float for float (tests/test_sim_arm.py
+    checks them against each other).
 
     Args:
         motor_map: joints ↔ ports, gears, limits and home pose.
@@ -83,24 +80,52 @@ class SimArm:
         self.motor_map = motor_map
         self.link = link_profile(link)
         self.model = model if model is not None else NxtMotorModel(motor_map)
-        self.servo = JointServo(motor_map, gains or ServoGains.for_link(self.link))
+        self.gains = gains or ServoGains.for_link(self.link)
         self.info = DeviceInfo(
             name=f"simulated NXT arm ({self.link.name})",
             kind="arm",
             detail=f"simulated {self.link.name} link, {self.link.cycle_hz:g} Hz servo",
             rates_hz={"servo": self.link.cycle_hz},
         )
-        self._events: list[_Event] = []
-        self._seq = 0
         self._t0: float | None = None
-        self._tick = 0
-        self._target: FloatArray | None = None
-        self._braked = True
-        self._samples: dict[int, tuple[float, list[int]]] = {}
-        self._latest: tuple[float, list[int]] = (0.0, [0, 0, 0])
-        self._latest_seq = 0
         self._read_seq = 0
-        self._refs = [0, 0, 0]
+        self._build_state()
+        # Compile (or load from numba's cache) now: nothing is due before +inf.
+        self._run_kernel(self.model.t_s)
+
+    def _build_state(self) -> None:
+        g, link, mm = self.gains, self.link, self.motor_map
+        af = np.zeros(nk.AF_SIZE, dtype=np.float64)
+        af[nk.A_CYCLE_HZ] = link.cycle_hz
+        af[nk.A_MEASURE_LAT] = link.measure_latency_s
+        af[nk.A_COMMAND_LAT] = link.command_latency_s
+        af[nk.A_T_SAMPLE] = af[nk.A_T_TICK] = math.inf  # nothing scheduled before the origin
+        af[nk.A_KP] = g.kp_power_per_deg
+        af[nk.A_KD] = g.kd_power_per_dps
+        af[nk.A_FRICTION] = g.friction_power
+        af[nk.A_DEAD_ZONE] = g.dead_zone_deg
+        af[nk.A_HOLD_SPEED] = g.hold_speed_dps
+        af[nk.A_MAX_POWER] = g.max_power
+        af[nk.A_SMOOTHING] = g.velocity_smoothing
+        ai = np.zeros(nk.AI_SIZE, dtype=np.int64)
+        ai[nk.A_BRAKED] = 1
+        ai[nk.A_REGULATED] = int(g.regulated)
+        jf = np.zeros((nk.JF_SIZE, 3), dtype=np.float64)
+        jf[nk.J_GEAR] = [j.gear_ratio for j in mm.joints]
+        jf[nk.J_DIRECTION] = [j.direction for j in mm.joints]
+        jf[nk.J_HOME] = mm.home_q_rad
+        # JointServo.set_target's clamp: one motor degree inside the stops.
+        margin = np.array([math.radians(1.0 / j.gear_ratio) for j in mm.joints])
+        jf[nk.J_CLIP_LO] = mm.lower_rad + margin
+        jf[nk.J_CLIP_HI] = mm.upper_rad - margin
+        jf[nk.J_LATEST_Q] = mm.motor_deg_to_joint([0, 0, 0])
+        ji = np.zeros((nk.JI_SIZE, 3), dtype=np.int64)
+        ji[nk.J_PORT] = [j.port_index for j in mm.joints]
+        # Commands in flight: at most one per tick within a command latency, plus slack.
+        cap = int(link.command_latency_s * link.cycle_hz) + 3
+        self._af, self._ai, self._jf, self._ji = af, ai, jf, ji
+        self._qt = np.zeros(cap, dtype=np.float64)
+        self._qc = np.zeros((cap, 3, 3), dtype=np.int64)
 
     # ------------------------------------------------------------ ArmDevice
 
@@ -109,36 +134,37 @@ class SimArm:
         for j in self.motor_map.joints:
             self.model.reset_motor_position(j.port_index, False)
             self.model.reset_motor_position(j.port_index, True)
-        self._refs = [0, 0, 0]
-        self._refs = self._counts()
+        self._ji[nk.J_REF] = 0
+        self._ji[nk.J_REF] = self._counts()
         self.info.state = LinkState.CONNECTED
 
     def close(self) -> None:
         """Brake the motors at once. Safe to call twice."""
         for j in self.motor_map.joints:
             self.model.set_output_state(command_to_state(j.port_index, MotorCommand(0, True, True)))
-        self._braked = True
+        self._ai[nk.A_BRAKED] = 1
         self.info.state = LinkState.DISCONNECTED
 
     def set_target(self, q_rad: FloatArray, now_s: float) -> None:
         """Advance to ``now_s``, then set the target (3,), radians; the next tick uses it."""
-        q = check_target(q_rad)
+        q = _checked_target(q_rad)
         self._advance_to(now_s)
-        self._target = q
-        self._braked = False
+        self._jf[nk.J_TARGET_Q] = q
+        self._ai[nk.A_HAS_TARGET] = 1
+        self._ai[nk.A_BRAKED] = 0
 
     def read(self, now_s: float) -> ArmReading:
         """Advance to ``now_s``; return the angles the host last received (one latency old)."""
         self._advance_to(now_s)
-        t_meas, counts = self._latest
-        fresh = self._latest_seq != self._read_seq
-        self._read_seq = self._latest_seq
-        return ArmReading(self.motor_map.motor_deg_to_joint(counts), t_meas, fresh)
+        seq = int(self._ai[nk.A_LATEST_SEQ])
+        fresh = seq != self._read_seq
+        self._read_seq = seq
+        return ArmReading(self._jf[nk.J_LATEST_Q].copy(), float(self._af[nk.A_T_LATEST]), fresh)
 
     def brake(self) -> None:
         """Brake every motor from the next tick on, holding where the arm is."""
-        self._braked = True
-        self._target = None
+        self._ai[nk.A_BRAKED] = 1
+        self._ai[nk.A_HAS_TARGET] = 0
 
     @property
     def true_q_rad(self) -> FloatArray:
@@ -147,59 +173,48 @@ class SimArm:
 
     # ------------------------------------------------------------ simulated time
 
-    def _push(self, t_s: float, kind: int, payload: object = None) -> None:
-        self._seq += 1
-        heapq.heappush(self._events, _Event(t_s, kind, self._seq, payload))
-
-    def _schedule_tick(self) -> None:
-        assert self._t0 is not None
-        t_tick = self._t0 + self._tick / self.link.cycle_hz
-        self._push(t_tick - self.link.measure_latency_s, _SAMPLE, self._tick)
-        self._push(t_tick, _TICK, self._tick)
-        self._tick += 1
-
     def _advance_to(self, now_s: float) -> None:
         if not math.isfinite(now_s):
             raise ValueError(f"now_s: {now_s} is not finite")
+        model = self.model
         if self._t0 is None:
             self._t0 = now_s
-            self.model.t_s = now_s - self.link.measure_latency_s
-            self._schedule_tick()
-        if now_s <= self.model.t_s:
+            model.t_s = now_s - self.link.measure_latency_s
+            af, ai = self._af, self._ai
+            af[nk.A_T0] = now_s
+            t_tick = now_s + 0 / self.link.cycle_hz  # tick 0, as the kernel schedules ticks
+            af[nk.A_T_SAMPLE] = t_tick - self.link.measure_latency_s
+            af[nk.A_T_TICK] = t_tick
+            ai[nk.A_SAMPLE_PENDING] = 1
+            ai[nk.A_TICK] = 1
+        if now_s <= model.t_s:
             return  # time never runs backwards; an older now_s changes nothing
-        while self._events and self._events[0].t_s <= now_s:
-            ev = heapq.heappop(self._events)
-            if ev.t_s > self.model.t_s:
-                self.model.advance(ev.t_s - self.model.t_s)
-            self._handle(ev)
-        if now_s > self.model.t_s:
-            self.model.advance(now_s - self.model.t_s)
+        self._run_kernel(now_s)
+
+    def _run_kernel(self, now_s: float) -> None:
+        model = self.model
+        model.sync_params()
+        mf, mi, mp = model.kernel_arrays()
+        t_s, status = nk.advance_arm(
+            mf, mi, mp, self._af, self._ai, self._jf, self._ji, self._qt, self._qc,
+            float(model.t_s), float(now_s),
+        )  # fmt: skip
+        model.t_s = t_s
+        model.states_changed()
+        if status != nk.ARM_OK:  # pragma: no cover - the capacity covers the latency
+            raise RuntimeError(f"command queue: more than {self._qt.shape[0]} commands in flight")
 
     def _counts(self) -> list[int]:
         return [
-            self.model.get_output_state(j.port_index).tacho_count - ref
-            for j, ref in zip(self.motor_map.joints, self._refs, strict=True)
+            self.model.get_output_state(j.port_index).tacho_count - int(ref)
+            for j, ref in zip(self.motor_map.joints, self._ji[nk.J_REF], strict=True)
         ]
 
-    def _handle(self, ev: _Event) -> None:
-        if ev.kind == _SAMPLE:
-            assert isinstance(ev.payload, int)
-            self._samples[ev.payload] = (ev.t_s, self._counts())
-        elif ev.kind == _TICK:
-            assert isinstance(ev.payload, int)
-            t_meas, counts = self._samples.pop(ev.payload)
-            self._latest = (t_meas, counts)
-            self._latest_seq += 1
-            if self._braked:
-                self.servo.hold(counts)
-            elif self._target is not None:
-                self.servo.set_target(self._target)
-            commands = self.servo.update(counts, t_meas)
-            if self._braked:
-                commands = [MotorCommand(0, True, True)] * 3
-            self._push(ev.t_s + self.link.command_latency_s, _APPLY, commands)
-            self._schedule_tick()
-        else:
-            assert isinstance(ev.payload, list)
-            for j, cmd in zip(self.motor_map.joints, ev.payload, strict=True):
-                self.model.set_output_state(command_to_state(j.port_index, cmd))
+
+def _checked_target(q_rad: FloatArray) -> FloatArray:
+    """:func:`drivers.nxt_arm.check_target`, with a short path for a finite (3,) float64 array."""
+    if type(q_rad) is np.ndarray and q_rad.shape == (3,) and q_rad.dtype == np.float64:
+        a, b, c = q_rad.tolist()
+        if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
+            return q_rad.copy()
+    return check_target(q_rad)

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from drivers import nxt_kernels as nk
 from drivers.nxt_model import (
     JointDrive,
     MotorMap,
     MotorMapError,
     MotorParams,
     NxtMotorModel,
-    _Motor,
 )
 from drivers.nxt_protocol import (
     MODE_BRAKE,
@@ -24,6 +24,7 @@ from drivers.nxt_protocol import (
     REG_IDLE,
     REG_SPEED,
     RUN_IDLE,
+    RUN_RAMP_DOWN,
     RUN_RAMP_UP,
     RUN_RUNNING,
     OutputState,
@@ -235,58 +236,58 @@ def test_params_speed_unit() -> None:
     assert MotorParams().no_load_dps == pytest.approx(FULL_DPS)
 
 
-def _reference_step(model: NxtMotorModel, m: _Motor, h: float) -> None:
-    """One motor sub-step written out from _drive and _check_limit (the unfused form)."""
-    target, tau, coasting = model._drive(m, h)
-    w = m.speed_dps
-    if coasting and (target == 0.0 or (w * target >= 0.0 and abs(w) > abs(target))):
-        tau = model.params.tau_coast_s
-    if w == 0.0 and target == 0.0:
-        return
-    decay = math.exp(-h / tau)
-    m.angle_deg += target * h + (w - target) * tau * (1.0 - decay)
-    m.speed_dps = target + (w - target) * decay
-    if abs(m.speed_dps) < 1e-6 and target == 0.0:
-        m.speed_dps = 0.0
-    if m.angle_deg > m.high_deg:
-        m.angle_deg = m.high_deg
-        m.speed_dps = min(0.0, m.speed_dps)
-    elif m.angle_deg < m.low_deg:
-        m.angle_deg = m.low_deg
-        m.speed_dps = max(0.0, m.speed_dps)
-    model._check_limit(m)
-
-
 @pytest.mark.parametrize(
-    ("mode", "power", "run", "limit"),
+    ("mode", "power", "run", "limit", "changed"),
     [
-        (MODE_ON | MODE_REGULATED, 60, RUN_RUNNING, 0),
-        (MODE_ON | MODE_BRAKE | MODE_REGULATED, 0, RUN_RUNNING, 0),
-        (MODE_ON, -40, RUN_RUNNING, 0),
-        (MODE_ON, 4, RUN_RUNNING, 0),
-        (MODE_ON | MODE_BRAKE, 80, RUN_RUNNING, 90),
-        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 0),
-        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 200),
-        (0, 0, RUN_IDLE, 0),
+        (MODE_ON | MODE_REGULATED, 60, RUN_RUNNING, 0, 0),
+        (MODE_ON | MODE_BRAKE | MODE_REGULATED, 0, RUN_RUNNING, 0, 0),
+        (MODE_ON, -40, RUN_RUNNING, 0, 0),
+        (MODE_ON, 4, RUN_RUNNING, 0, 0),
+        # Ports B and C sit at their hard stops, so only A covers a limited move.
+        (MODE_ON | MODE_BRAKE, 80, RUN_RUNNING, 90, 0b001),
+        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 0, 0b111),
+        (MODE_ON | MODE_REGULATED, 70, RUN_RAMP_UP, 200, 0b001),
+        (MODE_ON | MODE_BRAKE, -70, RUN_RAMP_DOWN, 0, 0b111),
+        (MODE_ON, 90, RUN_RAMP_DOWN, 120, 0b001),
+        (0, 0, RUN_IDLE, 0, 0),
     ],
 )
-def test_fused_motor_step_is_the_unfused_form_exactly(
-    mode: int, power: int, run: int, limit: int
+def test_compiled_motor_kernel_is_its_python_form_exactly(
+    mode: int, power: int, run: int, limit: int, changed: int
 ) -> None:
-    # Two models in the same state: one advanced by advance(), one by the reference.
-    fast, ref = NxtMotorModel(free_map()), NxtMotorModel(free_map())
-    spin = OutputState(0, 100, MODE_ON, REG_IDLE, 0, RUN_RUNNING, 0)
-    state = OutputState(0, power, mode, REG_SPEED, 0, run, limit)
-    for model in (fast, ref):
-        model.set_output_state(spin)
-    for k in range(700):
-        if k == 150:
-            fast.set_output_state(state)
-            ref.set_output_state(state)
-        fast.advance(1e-3)
-        for m in ref._motors:
-            _reference_step(ref, m, 1e-3)
-        ref.t_s += 1e-3
-    for a, b in zip(fast._motors, ref._motors, strict=True):
-        assert (a.angle_deg, a.speed_dps, a.state) == (b.angle_deg, b.speed_dps, b.state)
-    assert fast.motor_speed_dps(0) != 0.0 or power == 0 or run == RUN_IDLE or limit > 0
+    # The same arrays advanced by the machine code and by the Python it was compiled from,
+    # through partial sub-steps, the hard stop (default map) and the run-state changes.
+    model = NxtMotorModel(MotorMap.default(), battery_mv=7700)
+    model.set_output_state(OutputState(0xFF, 100, MODE_ON, REG_IDLE, 0, RUN_RUNNING, 0))
+    model.advance(0.15)
+    model.set_output_state(OutputState(0xFF, power, mode, REG_SPEED, 0, run, limit))
+    mf, mi, mp = model.kernel_arrays()
+    fast = (mf.copy(), mi.copy())
+    slow = (mf.copy(), mi.copy())
+    py_kernel = nk.advance_motors.py_func  # type: ignore[attr-defined]
+    masks_fast, masks_slow = 0, 0
+    for dt in (0.0, 0.0004, 0.001, 0.0123, 0.02, 0.3, 0.25, 1.5):
+        masks_fast |= nk.advance_motors(fast[0], fast[1], mp, dt)
+        masks_slow |= py_kernel(slow[0], slow[1], mp, dt)
+    assert masks_fast == masks_slow == changed
+    np.testing.assert_array_equal(fast[0], slow[0])
+    np.testing.assert_array_equal(fast[1], slow[1])
+    # It really moved (the comparison could fail).
+    assert not np.array_equal(fast[0][:, nk.M_ANGLE], mf[:, nk.M_ANGLE])
+
+
+def test_state_views_follow_the_physics_and_the_commands() -> None:
+    model = NxtMotorModel(free_map())
+    ramp = OutputState(1, -60, MODE_ON | MODE_BRAKE, REG_IDLE, 7, RUN_RAMP_DOWN, 0)
+    model.set_output_state(ramp)
+    assert model.get_output_state(1).state == ramp
+    model.advance(0.1)
+    assert model.get_output_state(1).state == ramp  # still ramping down
+    model.advance(0.2)  # past ramp_time_s: the firmware drops power and goes idle
+    assert model.get_output_state(1).state == OutputState(
+        1, 0, MODE_ON | MODE_BRAKE, REG_IDLE, 7, RUN_IDLE, 0
+    )
+    assert model.get_output_state(0).state == OutputState(0, 0, 0, REG_IDLE, 0, RUN_IDLE, 0)
+    # Views rebuilt from the arrays carry plain ints, as the protocol encoder expects.
+    model.states_changed()
+    assert all(type(v) is int for v in vars(model.get_output_state(1).state).values())

@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
+import heapq
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 import pytest
 
+from drivers import nxt_kernels as nk
 from drivers.base import ArmDevice
-from drivers.nxt_arm import BLUETOOTH, USB, JointServo, LinkProfile, ServoGains, TargetError
-from drivers.nxt_model import MotorMap
-from drivers.sim_arm import SimArm
+from drivers.nxt_arm import (
+    BLUETOOTH,
+    USB,
+    JointServo,
+    LinkProfile,
+    MotorCommand,
+    ServoGains,
+    TargetError,
+)
+from drivers.nxt_model import MotorMap, NxtMotorModel
+from drivers.sim_arm import SimArm, command_to_state
 
 TARGET = np.array([0.5, 0.8, -1.0])
 
@@ -132,3 +145,145 @@ def test_servo_law_signs_and_dead_zone() -> None:
     assert cmds[2].brake and cmds[2].power == 0  # within the dead zone and still
     big = servo.update([-1000.0, 1000.0, 0.0], 0.02)
     assert big[0].power == 100 and big[1].power == -100  # clamped
+
+
+class _ReferenceArm:
+    """The event loop as it was written before the kernel: a heap of events and JointServo."""
+
+    def __init__(self, mm: MotorMap, link: LinkProfile, gains: ServoGains) -> None:
+        self.mm, self.link = mm, link
+        self.model = NxtMotorModel(mm)
+        self.servo = JointServo(mm, gains)
+        self.events: list[tuple[float, int, int, object]] = []
+        self.seq, self.tick = 0, 0
+        self.t0: float | None = None
+        self.target: np.ndarray | None = None
+        self.braked = True
+        self.samples: dict[int, tuple[float, list[int]]] = {}
+        self.latest: tuple[float, list[int]] = (0.0, [0, 0, 0])
+        for j in mm.joints:
+            self.model.reset_motor_position(j.port_index, False)
+            self.model.reset_motor_position(j.port_index, True)
+
+    def counts(self) -> list[int]:
+        return [self.model.get_output_state(j.port_index).tacho_count for j in self.mm.joints]
+
+    def push(self, t: float, kind: int, payload: object) -> None:
+        self.seq += 1
+        heapq.heappush(self.events, (t, kind, self.seq, payload))
+
+    def schedule(self) -> None:
+        assert self.t0 is not None
+        t_tick = self.t0 + self.tick / self.link.cycle_hz
+        self.push(t_tick - self.link.measure_latency_s, 1, self.tick)
+        self.push(t_tick, 2, self.tick)
+        self.tick += 1
+
+    def advance_to(self, now: float) -> None:
+        if self.t0 is None:
+            self.t0 = now
+            self.model.t_s = now - self.link.measure_latency_s
+            self.schedule()
+        if now <= self.model.t_s:
+            return
+        while self.events and self.events[0][0] <= now:
+            t, kind, _, payload = heapq.heappop(self.events)
+            if t > self.model.t_s:
+                self.model.advance(t - self.model.t_s)
+            if kind == 1:
+                self.samples[payload] = (t, self.counts())  # type: ignore[index]
+            elif kind == 2:
+                t_meas, counts = self.samples.pop(payload)  # type: ignore[call-overload]
+                self.latest = (t_meas, counts)
+                if self.braked:
+                    self.servo.hold(counts)
+                elif self.target is not None:
+                    self.servo.set_target(self.target)
+                cmds = self.servo.update(counts, t_meas)
+                if self.braked:
+                    cmds = [MotorCommand(0, True, True)] * 3
+                self.push(t + self.link.command_latency_s, 0, cmds)
+                self.schedule()
+            else:
+                for j, cmd in zip(self.mm.joints, payload, strict=True):  # type: ignore[call-overload]
+                    self.model.set_output_state(command_to_state(j.port_index, cmd))
+        if now > self.model.t_s:
+            self.model.advance(now - self.model.t_s)
+
+    def read(self, now: float) -> tuple[np.ndarray, float]:
+        self.advance_to(now)
+        return self.mm.motor_deg_to_joint(self.latest[1]), self.latest[0]
+
+
+def _drive_both(arm: SimArm, other: SimArm | _ReferenceArm, seconds: float) -> int:
+    """Drive two arms through the same varied script; assert equal floats; count readings."""
+    rng = np.random.default_rng(5)
+    mm = arm.motor_map
+    arm.open()
+    t, q, n = 0.0, TARGET.copy(), 0
+    for k in range(round(seconds / 0.02)):
+        t += 0.02 if k % 7 else 0.0131
+        r = arm.read(t)
+        if isinstance(other, _ReferenceArm):
+            q_ref, t_ref = other.read(t)
+        else:
+            r_other = other.read(t)
+            q_ref, t_ref = r_other.q_rad, r_other.t_s
+            assert r_other.fresh == r.fresh
+        assert np.array_equal(r.q_rad, q_ref) and r.t_s == t_ref, (k, r, q_ref, t_ref)
+        assert np.array_equal(arm.true_q_rad, other.model.joint_angles_rad())
+        n += 1
+        if k % 40 == 25:
+            arm.brake()
+            if isinstance(other, _ReferenceArm):
+                other.braked, other.target = True, None
+            else:
+                other.brake()
+            continue
+        if k % 5 == 0:
+            q = rng.uniform(mm.lower_rad - 0.3, mm.upper_rad + 0.3)  # also beyond the stops
+        arm.set_target(q, t)
+        if isinstance(other, _ReferenceArm):
+            other.advance_to(t)
+            other.target, other.braked = q.copy(), False
+        else:
+            other.set_target(q, t)
+    return n
+
+
+@pytest.mark.parametrize(
+    ("link", "gains"),
+    [
+        (USB, None),
+        (BLUETOOTH, None),
+        # Command latency over two servo periods (several commands in flight) and a
+        # measure latency longer than one, unregulated with friction compensation.
+        (
+            LinkProfile("usb", cycle_hz=50.0, command_latency_s=0.05, measure_latency_s=0.03),
+            ServoGains(kp_power_per_deg=0.4, friction_power=8.0, regulated=False),
+        ),
+    ],
+)
+def test_kernel_event_loop_is_the_heap_and_joint_servo_float_for_float(
+    link: LinkProfile, gains: ServoGains | None
+) -> None:
+    g = gains or ServoGains.for_link(link)
+    mm = MotorMap.default()
+    arm = SimArm(mm, link, g)
+    assert _drive_both(arm, _ReferenceArm(mm, link, g), 2.0) == 100
+    assert np.max(np.abs(arm.true_q_rad - mm.home_q_rad)) > 0.3  # it really moved
+
+
+def test_compiled_arm_kernel_is_its_python_form_exactly(monkeypatch: pytest.MonkeyPatch) -> None:
+    fast = SimArm(MotorMap.default(), "bluetooth")
+    slow = SimArm(MotorMap.default(), "bluetooth")
+    py_kernel: Callable[..., tuple[float, int]] = nk.advance_arm.py_func  # type: ignore[attr-defined]
+    compiled: Callable[..., tuple[float, int]] = nk.advance_arm
+
+    def switch(*args: Any) -> tuple[float, int]:
+        # The arm under test is the one whose arrays are passed in.
+        kernel = py_kernel if args[3] is slow._af else compiled
+        return kernel(*args)
+
+    monkeypatch.setattr(nk, "advance_arm", switch)
+    assert _drive_both(fast, slow, 1.0) == 50
