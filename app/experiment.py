@@ -193,6 +193,35 @@ def _sections(asm: Assembly) -> tuple[tuple[str, str, str], ...]:
     return SECTIONS_DEFAULT
 
 
+# The measured arm is checked against the walls within this distance (the closest
+# approach reported; a negative distance is a collision).
+CHECK_REACH_M = 0.02
+
+
+def _may_be_within(
+    result: StepResult | None,
+    seg_measured: np.ndarray,
+    reach_m: float,
+    step_reach_m: float,
+    margin_m: float,
+) -> bool:
+    """False only when the measured capsules are surely farther than ``reach_m`` from
+    every obstacle, so that the collision query can be skipped.
+
+    The latest step's prediction had its nearest pair at ``min_distance_m`` (inf:
+    nothing within the step's own reach ``step_reach_m``, which is then a lower bound);
+    every point of a measured capsule axis lies within the largest end-point
+    displacement of the predicted one (same radii), so its distance is at least the
+    predicted one minus that displacement. ``margin_m`` covers the first-order error of
+    the step's followed distances.
+    """
+    if result is None:
+        return True
+    lower = min(result.min_distance_m, step_reach_m)
+    shift = float(np.abs(seg_measured - result.pose.segments_in_base).max()) * math.sqrt(3.0)
+    return lower - shift - margin_m < reach_m
+
+
 def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> TrialResult:
     """Run one seeded trial of ``method`` on the assembly's scene (which needs a ``task``)."""
     task = asm.scene.task or {}
@@ -222,6 +251,8 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
     t_begin = runner.now_s
 
     world = asm.controller.world
+    step_reach = asm.controller.reach_m(runner.source)
+    margin = asm.controller.config.requery_m + 1e-3
     ts: list[float] = []
     tips: list[np.ndarray] = []
     forces: list[float] = []
@@ -240,15 +271,16 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
         if not reading.fresh:
             return
         pose = forward(asm.arm, reading.q_rad)
-        prox = world.query(pose.segments_in_base, pose.radii_m, 0.02)
-        if len(prox):
-            d = float(prox.signed_distance_m.min())
-            min_d = min(min_d, d)
-            if d < 0.0:
-                collisions += 1
+        res = last["result"]
+        if _may_be_within(res, pose.segments_in_base, CHECK_REACH_M, step_reach, margin):
+            prox = world.query(pose.segments_in_base, pose.radii_m, CHECK_REACH_M)
+            if len(prox):
+                d = float(prox.signed_distance_m.min())
+                min_d = min(min_d, d)
+                if d < 0.0:
+                    collisions += 1
         ts.append(t - t_begin)
         tips.append(np.array(pose.tip_in_base))
-        res = last["result"]
         if res is not None:
             f = res.device_force_n
             forces.append(float(np.linalg.norm(f)))

@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from drivers import operator_kernels as _k
 
 FloatArray = NDArray[np.float64]
 
@@ -265,10 +266,12 @@ def _validate_widths(width_m: ArrayLike, n_in: int, keep: list[int]) -> list[flo
     return [float(w[i]) for i in keep]
 
 
+# Initial length of the ring of seen tips (it doubles when full): tips shown within one
+# reaction delay, 200 at 1 kHz, plus the one being acted on.
+_SEEN_CAPACITY = 256
+
 # Arc-length step of the table that maps path length to steering effort, metres.
 _EFFORT_STEP_M = 5e-4
-# Tremor is precomputed for this many internal steps at a time (one numpy call).
-_TREMOR_BLOCK = 1024
 
 
 Vec3 = tuple[float, float, float]
@@ -321,8 +324,11 @@ class OperatorModel:
     model by ``dt_s`` given the force the device renders and the tip the person sees.
 
     The inner loop runs at 1 kHz for tens of simulated seconds per trial, so the
-    per-step arithmetic is on Python floats (3-tuples): for 3-vectors that is several
-    times faster than numpy's per-call overhead. Arrays are used at the edges.
+    per-step arithmetic is compiled (:mod:`drivers.operator_kernels`): the state lives
+    in small float64/int64 arrays owned by the model, which the kernels update in
+    place. The generator's draws and the tremor's sinusoids are still computed here
+    with numpy, in the same calls and block sizes, so a seed gives the same trajectory
+    as ever. Validation stays at this class's edges.
     """
 
     def __init__(
@@ -374,30 +380,92 @@ class OperatorModel:
 
         self._rng = np.random.default_rng(seed)
         self._init_tremor()
-        self._normal_block: list[float] = []
-        self._normal_i = 0
-
-        self.t_s = 0.0
-        self._theta_s = 0.0  # the person's own progress clock, nominal seconds
-        self._s_m = 0.0
-        # The path segment holding _s_m (kept in step with it: one bisection per step).
-        self._seg_j = self._segment_at(0.0)
-        self._x: Vec3 = self._pts[0]
-        self._v: Vec3 = (0.0, 0.0, 0.0)
-        self._corr: Vec3 = (0.0, 0.0, 0.0)
-        self._drift: Vec3 = (0.0, 0.0, 0.0)
-        self._felt: Vec3 = (0.0, 0.0, 0.0)
-        self._seen: deque[tuple[float, Vec3]] = deque()
+        self._init_arrays()
         self._latest_tip: Vec3 | None = None
-        self._tremor_block: list[list[float]] = []
-        self._tremor_i = 0
-        self._tremor_h = -1.0
-        self._decay_h = -1.0
-        self._feel_a = 0.0
-        self._drift_decay = 1.0
-        self._drift_kick = 0.0
+        # The tip object appended last: the Falcon re-shows the same tuple until a new
+        # one is observed, and a repeat adds nothing (the newest sample at or before
+        # the reaction horizon has the same value with or without it).
+        self._seen_last: Vec3 | None = None
+        # The two tuples last loaded as the mechanical stop (None: reload next time).
+        self._box_lo: Sequence[float] | None = None
+        self._box_hi: Sequence[float] | None = None
+        # The step_validated step length and how it splits into internal steps.
+        self._dt_s = -1.0
+        self._n_int = 1
+        self._h = -1.0
+        self._decay_h = -1.0  # the step length of the per-step constants (none yet)
+        self._out = np.zeros(3, dtype=np.float64)  # scratch for callers without one
+        self._warm()
 
     # --- construction helpers -------------------------------------------------
+
+    def _init_arrays(self) -> None:
+        """The kernels' arrays (layout in :mod:`drivers.operator_kernels`), at rest."""
+        p = self.params
+        st = np.zeros(_k.N_ST, dtype=np.float64)
+        st[_k.X : _k.X + 3] = self._pts[0]
+        st[_k.DRIFT_DECAY] = 1.0
+        st[_k.TREMOR_H] = -1.0
+        st[_k.FEEL_TC] = p.feel_time_constant_s
+        st[_k.LATERAL_W] = p.lateral_weight
+        st[_k.RESIST_K] = p.resist_gain_per_n
+        st[_k.VISUAL_GAIN] = p.visual_gain_per_s
+        st[_k.MAX_CORR] = p.max_correction_m
+        st[_k.PROJ_WINDOW] = p.projection_window_m
+        st[_k.TREMOR_RMS] = p.tremor_rms_m
+        st[_k.DRIFT_RMS] = p.drift_rms_m
+        st[_k.K_HAND] = p.hand_stiffness_n_per_m
+        st[_k.C_HAND] = p.hand_damping_ns_per_m
+        st[_k.M_HAND] = p.hand_mass_kg
+        st[_k.DELAY] = p.reaction_delay_s
+        st[_k.TOL_FRAC] = p.tolerance_fraction
+        st[_k.DURATION] = self.nominal_duration_s
+        st[_k.PEAK_SPEED] = self._peak_speed_mps
+        st[_k.RAMP] = p.ramp_time_s
+        st[_k.EFFORT_LEN] = self.effort_length_m
+        st[_k.HAS_WIDTHS] = 0.0 if self._widths is None else 1.0
+        if self._up is not None:
+            st[_k.HAS_UP] = 1.0
+            st[_k.UP : _k.UP + 3] = self._up
+        self._st = st
+
+        n = len(self._pts)
+        path = np.zeros((n, _k.N_PATH), dtype=np.float64)
+        path[:, _k.P : _k.P + 3] = np.array(self._pts, dtype=np.float64)
+        if n > 1:
+            path[:-1, _k.D : _k.D + 3] = np.array(self._dirs, dtype=np.float64)
+            path[:-1, _k.LEN] = self._seg_len
+        path[:, _k.SV] = self._s_vertex
+        if self._widths is not None:
+            path[:, _k.W] = self._widths
+        eff = np.column_stack([self._eff_s, self._eff_sigma])
+        ist = np.zeros(_k.N_IST, dtype=np.int64)
+        ist[_k.N_PTS] = n
+        ist[_k.EFF_OFF] = path.size
+        ist[_k.EFF_N] = eff.shape[0]
+        ist[_k.NORMAL_OFF] = path.size + eff.size
+        ist[_k.TREMOR_OFF] = ist[_k.NORMAL_OFF] + _k.NORMAL_BLOCK
+        ist[_k.SEEN_OFF] = ist[_k.TREMOR_OFF] + 3 * _k.TREMOR_BLOCK
+        ist[_k.SEEN_CAP] = _SEEN_CAPACITY
+        ist[_k.SEG_J] = self._segment_at(0.0)
+        ist[_k.NORMAL_I] = _k.NORMAL_BLOCK  # used up: the first draw fetches a block
+        ist[_k.TREMOR_I] = _k.TREMOR_BLOCK
+        self._ist = ist
+        tab = np.zeros(int(ist[_k.SEEN_OFF]) + 4 * _SEEN_CAPACITY, dtype=np.float64)
+        tab[: path.size] = path.ravel()
+        tab[path.size : path.size + eff.size] = eff.ravel()
+        self._tab = tab
+
+    def _warm(self) -> None:
+        """Compile (or load from numba's disk cache) every kernel signature the model uses.
+
+        Done at construction, never lazily inside the 1 kHz loop. Zero steps: no state
+        changes.
+        """
+        # h = -1 matches the "no step yet" marker: the per-step constants stay unset.
+        self._run(0, 1, -1.0, (0.0, 0.0, 0.0), False, self._out)
+        self._run(0, 1, -1.0, (0.0, 0.0, 0.0), True, self._out)
+        _k.nominal_s(self._st, self._ist, self._tab, 0.0)
 
     def _init_effort(self) -> None:
         """Tabulate the effort length sigma(s) = integral of max(1, v_cruise tau / W(s)) ds.
@@ -425,18 +493,6 @@ class OperatorModel:
         self._eff_sigma = sigma.tolist()
         self.effort_length_m = float(sigma[-1])
 
-    def _s_of_sigma(self, sigma_m: float) -> float:
-        """Arc length (m) at effort length ``sigma_m``, linear in the table."""
-        sig = self._eff_sigma
-        i = bisect.bisect_right(sig, sigma_m) - 1
-        # min(max(i, 0), len(sig) - 2), without the builtin calls (a hot spot).
-        if i < 0:
-            i = 0
-        if len(sig) - 2 < i:
-            i = len(sig) - 2
-        s0, s1, g0, g1 = self._eff_s[i], self._eff_s[i + 1], sig[i], sig[i + 1]
-        return s0 + (s1 - s0) * (sigma_m - g0) / (g1 - g0) if g1 > g0 else s0
-
     def width_at(self, s_m: float) -> float:
         """Free width at arc length ``s_m``, device frame, metres (inf without widths)."""
         w = self._widths
@@ -446,17 +502,6 @@ class OperatorModel:
             return w[0]
         i = self._segment_at(s_m)
         u = min(max((s_m - self._s_vertex[i]) / self._seg_len[i], 0.0), 1.0)
-        return w[i] + (w[i + 1] - w[i]) * u
-
-    def _width_here(self) -> float:
-        """:meth:`width_at` the intent's arc length, on the cached segment index."""
-        w = self._widths
-        if w is None:
-            return math.inf
-        if len(w) == 1:
-            return w[0]
-        i = self._seg_j
-        u = min(max((self._s_m - self._s_vertex[i]) / self._seg_len[i], 0.0), 1.0)
         return w[i] + (w[i + 1] - w[i]) * u
 
     def _init_tremor(self) -> None:
@@ -506,14 +551,45 @@ class OperatorModel:
         return self._path.copy()
 
     @property
+    def t_s(self) -> float:
+        """Model time, seconds (0 at construction)."""
+        return float(self._st[_k.T])
+
+    @t_s.setter
+    def t_s(self, value: float) -> None:
+        self._st[_k.T] = float(value)
+
+    @property
+    def _s_m(self) -> float:
+        """Arc length of the intent along the path, metres."""
+        return float(self._st[_k.S])
+
+    @property
+    def _theta_s(self) -> float:
+        """The person's own progress clock, nominal seconds."""
+        return float(self._st[_k.THETA])
+
+    @property
+    def _corr(self) -> Vec3:
+        """(3,) the visual correction of the aim, device frame, metres."""
+        c = self._st[_k.CORR : _k.CORR + 3].tolist()
+        return (c[0], c[1], c[2])
+
+    @property
     def position_in_device(self) -> FloatArray:
         """(3,) hand (= grip) position, device frame, metres."""
-        return np.array(self._x, dtype=np.float64)
+        return self._st[_k.X : _k.X + 3].copy()
+
+    @property
+    def position_vec3(self) -> Vec3:
+        """(3,) hand position as a tuple of floats, device frame, metres (no array)."""
+        x = self._st[_k.X : _k.X + 3].tolist()
+        return (x[0], x[1], x[2])
 
     @property
     def velocity_in_device(self) -> FloatArray:
         """(3,) hand velocity, device frame, m/s."""
-        return np.array(self._v, dtype=np.float64)
+        return self._st[_k.V : _k.V + 3].copy()
 
     @property
     def intent_in_device(self) -> FloatArray:
@@ -540,7 +616,7 @@ class OperatorModel:
         """
         if not self.intent_finished:
             return False
-        tip = self._latest_tip if self._latest_tip is not None else self._x
+        tip = self._latest_tip if self._latest_tip is not None else self.position_vec3
         end = self._pts[-1]
         dist = math.dist(tip, end)
         return dist <= self.params.done_tolerance_m
@@ -550,7 +626,6 @@ class OperatorModel:
     def _segment_at(self, s_m: float) -> int:
         i = bisect.bisect_right(self._s_vertex, s_m) - 1
         last = len(self._seg_len) - 1
-        # min(max(i, 0), last), without the builtin calls (a hot spot).
         if i < 0:
             i = 0
         return last if last < i else i
@@ -567,68 +642,11 @@ class OperatorModel:
             return (0.0, 0.0, 0.0)
         return self._dirs[self._segment_at(s_m)]
 
-    def _lateral_error(self, tip: Vec3) -> Vec3:
-        """The tip's offset from the path, perpendicular to the local path direction.
-
-        The nearest point is searched on the part of the path within the projection
-        window of the intent's arc length, so a path passing near itself is not confused.
-        """
-        if not self._seg_len:
-            a = self._pts[0]
-            return (tip[0] - a[0], tip[1] - a[1], tip[2] - a[2])
-        w = self.params.projection_window_m
-        s_lo, s_hi = self._s_m - w, self._s_m + w
-        t0, t1, t2 = tip
-        pts, dirs, s_vertex, seg_len = self._pts, self._dirs, self._s_vertex, self._seg_len
-        best_d2 = math.inf
-        e0 = e1 = e2 = d0 = d1 = d2 = 0.0
-        # Scalar arithmetic (a hot spot); the same operations in the same order as
-        # the vector form r = tip - a, u = clamp(r·d), e = r - d u.
-        for i in range(self._segment_at(s_lo), self._segment_at(s_hi) + 1):
-            a, d, s0 = pts[i], dirs[i], s_vertex[i]
-            r0, r1, r2 = t0 - a[0], t1 - a[1], t2 - a[2]
-            di0, di1, di2 = d
-            # Conditionals instead of min/max calls: the same values (builtins keep
-            # the first argument on ties), at a fraction of the cost.
-            x_lo = s_lo - s0
-            u_lo = x_lo if x_lo > 0.0 else 0.0
-            x_hi, len_i = s_hi - s0, seg_len[i]
-            u_hi = x_hi if x_hi < len_i else len_i
-            u = r0 * di0 + r1 * di1 + r2 * di2
-            if u_lo > u:
-                u = u_lo
-            if u_hi < u:
-                u = u_hi
-            f0, f1, f2 = r0 - di0 * u, r1 - di1 * u, r2 - di2 * u
-            dist2 = f0 * f0 + f1 * f1 + f2 * f2
-            if dist2 < best_d2:
-                best_d2 = dist2
-                e0, e1, e2, d0, d1, d2 = f0, f1, f2, di0, di1, di2
-        along = e0 * d0 + e1 * d1 + e2 * d2
-        return (e0 - d0 * along, e1 - d1 * along, e2 - d2 * along)
-
     # --- dynamics -------------------------------------------------------------
 
     def _nominal_s(self, theta_s: float) -> float:
         """Arc length reached at nominal time ``theta_s`` on the smooth trapezoid, metres."""
-        if self._widths is None:
-            return self._nominal_sigma(theta_s)
-        return self._s_of_sigma(self._nominal_sigma(theta_s))
-
-    def _nominal_sigma(self, theta_s: float) -> float:
-        """Effort length reached at nominal time ``theta_s`` on the smooth trapezoid, m."""
-        v = self._peak_speed_mps
-        T = self.nominal_duration_s
-        ta = self.params.ramp_time_s
-        if theta_s <= 0.0:
-            return 0.0
-        if theta_s >= T:
-            return self.effort_length_m
-        if theta_s < ta:
-            return v * ta * _smoothstep5_integral(theta_s / ta)
-        if theta_s <= T - ta:
-            return 0.5 * v * ta + v * (theta_s - ta)
-        return self.effort_length_m - v * ta * _smoothstep5_integral((T - theta_s) / ta)
+        return float(_k.nominal_s(self._st, self._ist, self._tab, float(theta_s)))
 
     def nominal_speed_mps(self, theta_s: float) -> float:
         """Speed of the intent at nominal time ``theta_s`` with no resistance, m/s."""
@@ -645,7 +663,9 @@ class OperatorModel:
         return v_sigma / max(1.0, self.params.cruise_speed_mps * self.params.steering_time_s / w)
 
     def _intent(self) -> Vec3:
-        p, c, d = self._point_at(self._s_m), self._corr, self._drift
+        st = self._st
+        p = self._point_at(self._s_m)
+        c, d = st[_k.CORR : _k.CORR + 3].tolist(), st[_k.DRIFT : _k.DRIFT + 3].tolist()
         return (p[0] + c[0] + d[0], p[1] + c[1] + d[1], p[2] + c[2] + d[2])
 
     def resist_rate(self, felt_force_n: ArrayLike) -> float:
@@ -678,15 +698,6 @@ class OperatorModel:
         sin = math.sin
         out = [sum(a * sin(w * t_s + ph) for a, w, ph in axis) for axis in self._tremor_terms]
         return (out[0], out[1], out[2])
-
-    def _normals3(self) -> list[float]:
-        """Three standard normal draws, taken from a block (one generator call per block)."""
-        if self._normal_i + 3 > len(self._normal_block):
-            self._normal_block = self._rng.standard_normal(3 * 1024).tolist()
-            self._normal_i = 0
-        i = self._normal_i
-        self._normal_i = i + 3
-        return self._normal_block[i : i + 3]
 
     def step(
         self,
@@ -721,67 +732,111 @@ class OperatorModel:
         if seen_tip_in_device is not None:
             tip = _as_vec3(seen_tip_in_device, "seen_tip_in_device")
             self._latest_tip = tip
-            self._seen.append((self.t_s, tip))
+            self._see(tip)
         n = max(1, math.ceil(dt_s / MAX_INTERNAL_STEP_S - 1e-9))
-        h = dt_s / n
-        for _ in range(n):
-            self._substep(h, f)
-        return np.array(self._x, dtype=np.float64)
+        out = np.empty(3, dtype=np.float64)
+        self._run(n, 1, dt_s / n, f, False, out)
+        return out
 
-    def _delayed_tip(self) -> Vec3 | None:
-        """The newest seen tip that is at least the reaction delay old, or None."""
-        horizon = self.t_s - self.params.reaction_delay_s
-        seen = self._seen
-        # Keep exactly one sample at or before the horizon: it is what the person acts on.
-        while len(seen) >= 2 and seen[1][0] <= horizon:
-            seen.popleft()
-        if seen and seen[0][0] <= horizon:
-            return seen[0][1]
-        return None
+    def _see(self, tip: Vec3) -> None:
+        """Append ``(t_s, tip)`` to the ring of seen tips, growing it when full."""
+        ist, tab = self._ist, self._tab
+        off, cap = int(ist[_k.SEEN_OFF]), int(ist[_k.SEEN_CAP])
+        head, count = int(ist[_k.SEEN_HEAD]), int(ist[_k.SEEN_N])
+        if count == cap:
+            # Unroll the ring into a twice larger one, oldest first (it is the last
+            # table, so the others keep their offsets).
+            ring = tab[off:].reshape(cap, 4)
+            grown = np.zeros(off + 8 * cap, dtype=np.float64)
+            grown[:off] = tab[:off]
+            grown[off : off + 4 * count] = ring[(head + np.arange(count)) % cap].ravel()
+            self._tab = tab = grown
+            ist[_k.SEEN_HEAD] = head = 0
+            ist[_k.SEEN_CAP] = cap = 2 * cap
+        slot = off + 4 * ((head + count) % cap)
+        tab[slot : slot + 4] = (self._st[_k.T], tip[0], tip[1], tip[2])
+        ist[_k.SEEN_N] = count + 1
+        self._seen_last = tip
 
     def _set_step(self, h: float) -> None:
-        """Cache the per-step constants of a step length ``h`` (it rarely changes)."""
-        p = self.params
+        """Set the per-step constants of a step length ``h`` (it rarely changes)."""
+        p, st = self.params, self._st
         self._decay_h = h
         if p.feel_time_constant_s > 0.0:
-            self._feel_a = 1.0 - math.exp(-h / p.feel_time_constant_s)
+            st[_k.FEEL_A] = 1.0 - math.exp(-h / p.feel_time_constant_s)
         decay = math.exp(-h / p.drift_time_constant_s)
-        self._drift_decay = decay
-        self._drift_kick = p.drift_rms_m * math.sqrt(1.0 - decay * decay)
+        st[_k.DRIFT_DECAY] = decay
+        st[_k.DRIFT_KICK] = p.drift_rms_m * math.sqrt(1.0 - decay * decay)
 
-    def _tremor_next(self, h: float) -> Vec3:
-        """The tremor force at ``t_s`` (already advanced by ``h``), from a precomputed block.
+    def _tremor_block(self, t0_s: float, h: float) -> FloatArray:
+        """(TREMOR_BLOCK, 3) tremor force at ``t0_s + h * i``, newtons (one numpy call).
 
-        One numpy evaluation covers ``_TREMOR_BLOCK`` steps of length ``h``: the sum of
-        sinusoids is the hot spot of a pure-Python step. A change of ``h`` restarts it.
+        The sum of sinusoids per step is what a per-step evaluation would spend its
+        time on; a block covers ~1 s of 1 ms steps.
         """
-        if h != self._tremor_h or self._tremor_i >= len(self._tremor_block):
-            t = self.t_s + h * np.arange(_TREMOR_BLOCK)
-            ph = self._tremor_omega[None] * t[:, None, None] + self._tremor_phase_rad[None]
-            self._tremor_block = (np.sin(ph) * self._tremor_force_amp_n[None]).sum(axis=2).tolist()
-            self._tremor_i = 0
-            self._tremor_h = h
-        v = self._tremor_block[self._tremor_i]
-        self._tremor_i += 1
-        return (v[0], v[1], v[2])
+        t = t0_s + h * np.arange(_k.TREMOR_BLOCK)
+        ph = self._tremor_omega[None] * t[:, None, None] + self._tremor_phase_rad[None]
+        block = (np.sin(ph) * self._tremor_force_amp_n[None]).sum(axis=2)
+        return np.ascontiguousarray(block, dtype=np.float64)
 
-    def _dead_band(self, err: Vec3) -> Vec3:
-        """Minimum intervention: shrink the horizontal lateral error by the dead band."""
-        band = self.params.tolerance_fraction * 0.5 * self._width_here()
-        up = self._up
-        if up is not None:
-            e_up = _dot(err, up)
-            vert: Vec3 = (up[0] * e_up, up[1] * e_up, up[2] * e_up)
-            horiz: Vec3 = (err[0] - vert[0], err[1] - vert[1], err[2] - vert[2])
-        else:
-            vert, horiz = (0.0, 0.0, 0.0), err
-        n_h = math.sqrt(_dot(horiz, horiz))
-        keep = max(0.0, 1.0 - band / n_h) if n_h > 0.0 else 0.0
-        return (
-            vert[0] + keep * horiz[0],
-            vert[1] + keep * horiz[1],
-            vert[2] + keep * horiz[2],
+    def _run(self, n_total: int, n_int: int, h: float, f: Vec3, clip: bool, out: FloatArray) -> int:
+        """``n_total`` internal steps of ``h`` seconds, in as few kernel calls as can be.
+
+        Args:
+            n_total: internal steps to take.
+            n_int: internal steps per outer step (the stop acts after each outer step).
+            h: internal step length, seconds.
+            f: (3,) device force, device frame, newtons.
+            clip: apply the stop loaded by :meth:`_set_box` after every outer step.
+            out: (3,) written with the final hand position (held in the box when
+                ``clip``), metres.
+
+        Returns:
+            How many outer steps ended outside the box (and were clipped).
+        """
+        if h != self._decay_h:
+            self._set_step(h)
+        k, clips = _k.advance(
+            self._st, self._ist, self._tab, f[0], f[1], f[2], h, 0, n_total, n_int, clip, out
         )
+        if k < n_total:
+            clips += self._resume(k, n_total, n_int, h, f, clip, out)
+        return int(clips)
+
+    def _resume(
+        self, k: int, n_total: int, n_int: int, h: float, f: Vec3, clip: bool, out: FloatArray
+    ) -> int:
+        """Refill the block(s) the kernel stopped for and go on from step ``k`` (see _run)."""
+        st, ist, p = self._st, self._ist, self.params
+        clips = 0
+        while k < n_total:
+            if p.drift_rms_m > 0.0 and ist[_k.NORMAL_I] + 3 > _k.NORMAL_BLOCK:
+                off = int(ist[_k.NORMAL_OFF])
+                self._tab[off : off + _k.NORMAL_BLOCK] = self._rng.standard_normal(_k.NORMAL_BLOCK)
+                ist[_k.NORMAL_I] = 0
+            if p.tremor_rms_m > 0.0 and (
+                h != st[_k.TREMOR_H] or ist[_k.TREMOR_I] >= _k.TREMOR_BLOCK
+            ):
+                # The block starts at the step's end time (t_s + h, as the step adds it).
+                off = int(ist[_k.TREMOR_OFF])
+                block = self._tremor_block(float(st[_k.T]) + h, h)
+                self._tab[off : off + 3 * _k.TREMOR_BLOCK] = block.ravel()
+                ist[_k.TREMOR_I] = 0
+                st[_k.TREMOR_H] = h
+            k, more = _k.advance(
+                st, ist, self._tab, f[0], f[1], f[2], h, k, n_total, n_int, clip, out
+            )
+            clips += more
+        return clips
+
+    def _set_box(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> None:
+        """Load the stop's corners (lower, upper; device frame, metres) into the state."""
+        lo, hi = lo_in_device, hi_in_device
+        self._st[_k.BOX : _k.BOX + 6] = (lo[0], lo[1], lo[2], hi[0], hi[1], hi[2])
+        # Only two tuples (which cannot change) are remembered as already loaded.
+        both_tuples = isinstance(lo, tuple) and isinstance(hi, tuple)
+        self._box_lo = lo if both_tuples else None
+        self._box_hi = hi if both_tuples else None
 
     def step_validated(
         self,
@@ -791,13 +846,14 @@ class OperatorModel:
         seen_tip_in_device: Vec3 | None,
         lo_in_device: Sequence[float],
         hi_in_device: Sequence[float],
+        out: FloatArray | None = None,
     ) -> int:
         """``n_steps`` of :meth:`step` then :meth:`constrain`, on already-validated input.
 
         The simulated Falcon's hot path: the same arithmetic as calling ``step(dt_s,
         force_n, seen_tip_in_device)`` and ``constrain(lo, hi)`` ``n_steps`` times, without
         re-validating the inputs at every step (the caller has: ``force_n`` and the tip are
-        tuples of finite floats, ``dt_s`` is finite and > 0).
+        tuples of finite floats, ``dt_s`` is finite and > 0), in one compiled call.
 
         Args:
             n_steps: steps to take (none if <= 0).
@@ -805,145 +861,43 @@ class OperatorModel:
             force_n: (3,) device force on the hand, device frame, newtons.
             seen_tip_in_device: (3,) the tip shown now, device frame, metres, or None.
             lo_in_device: (3,) lower corner of the mechanical box, metres.
-            hi_in_device: (3,) upper corner, metres.
+            hi_in_device: (3,) upper corner, metres. Passing the same two tuples every
+                call saves reloading them.
+            out: (3,) float64, written with the hand position after the steps, held in
+                the box, metres; or None.
 
         Returns:
             How many of the steps ended outside the box (and were clipped).
         """
-        n_int = max(1, math.ceil(dt_s / MAX_INTERNAL_STEP_S - 1e-9))
-        h = dt_s / n_int
-        seen = self._seen
-        substep = self._substep
-        lo0, lo1, lo2 = lo_in_device[0], lo_in_device[1], lo_in_device[2]
-        hi0, hi1, hi2 = hi_in_device[0], hi_in_device[1], hi_in_device[2]
-        clips = 0
-        for _ in range(n_steps):
+        # The 1 kHz path of a headless run: what _run does, inlined (a Python call
+        # costs as much as a compiled step), with the step split and the box cached.
+        if lo_in_device is not self._box_lo or hi_in_device is not self._box_hi:
+            self._set_box(lo_in_device, hi_in_device)
+        if dt_s != self._dt_s:
+            self._n_int = max(1, math.ceil(dt_s / MAX_INTERNAL_STEP_S - 1e-9))
+            self._h = dt_s / self._n_int
+            self._dt_s = dt_s
+        n_int, h = self._n_int, self._h
+        if n_steps > 0:
+            n_total = n_steps * n_int
             if seen_tip_in_device is not None:
                 self._latest_tip = seen_tip_in_device
-                # Re-showing the same tip adds nothing: the newest sample at or before
-                # the reaction horizon has the same value with or without the repeat.
-                if not seen or seen[-1][1] is not seen_tip_in_device:
-                    seen.append((self.t_s, seen_tip_in_device))
-            for _ in range(n_int):
-                substep(h, force_n)
-            x = self._x
-            if lo0 <= x[0] <= hi0 and lo1 <= x[1] <= hi1 and lo2 <= x[2] <= hi2:
-                continue
-            self.constrain(lo_in_device, hi_in_device)
-            clips += 1
-        return clips
-
-    @property
-    def position_vec3(self) -> Vec3:
-        """(3,) hand position as a tuple of floats, device frame, metres (no array)."""
-        return self._x
-
-    def _substep(self, h: float, f: Vec3) -> None:
-        # The hot spot of a headless run: the helpers (_resist_rate, _point_at,
-        # _tremor_next, _normals3) are inlined here with their exact arithmetic.
-        p = self.params
+                if self._seen_last is not seen_tip_in_device:
+                    self._see(seen_tip_in_device)
+        else:
+            n_total = 0
         if h != self._decay_h:
             self._set_step(h)
-        has_path = bool(self._seg_len)
-
-        # Voluntary reaction to force: what the person "feels" is a low-passed force.
-        if p.feel_time_constant_s > 0.0:
-            a = self._feel_a
-            g = self._felt
-            felt: Vec3 = (
-                g[0] + a * (f[0] - g[0]),
-                g[1] + a * (f[1] - g[1]),
-                g[2] + a * (f[2] - g[2]),
+        f0, f1, f2 = force_n
+        k, clips = _k.advance(
+            self._st, self._ist, self._tab, f0, f1, f2, h, 0, n_total, n_int, True,
+            self._out if out is None else out,
+        )  # fmt: skip
+        if k < n_total:
+            clips += self._resume(
+                k, n_total, n_int, h, force_n, True, self._out if out is None else out
             )
-        else:
-            felt = f
-        self._felt = felt
-
-        # Intent progress: the nominal profile, on a clock slowed by resistance.
-        duration = self.nominal_duration_s
-        if self._theta_s < duration:
-            # The slowing law of _resist_rate.
-            t = self._dirs[self._seg_j] if has_path else (0.0, 0.0, 0.0)
-            along = felt[0] * t[0] + felt[1] * t[1] + felt[2] * t[2]
-            l0, l1, l2 = felt[0] - t[0] * along, felt[1] - t[1] * along, felt[2] - t[2] * along
-            push = -along if -along > 0.0 else 0.0  # max(0.0, -along)
-            f_resist = push + p.lateral_weight * math.sqrt(l0 * l0 + l1 * l1 + l2 * l2)
-            rate = 1.0 / (1.0 + p.resist_gain_per_n * f_resist)
-            theta = self._theta_s + h * rate
-            self._theta_s = duration if duration < theta else theta
-            self._s_m = self._nominal_s(self._theta_s)
-            self._seg_j = self._segment_at(self._s_m)
-
-        # Visual correction on the delayed view; at the end the whole error counts
-        # (goal-seeking homing on the final waypoint), before it only the lateral part.
-        seen = self._delayed_tip()
-        if seen is not None and p.visual_gain_per_s > 0.0:
-            if self._theta_s >= duration:
-                end = self._pts[-1]
-                err: Vec3 = (seen[0] - end[0], seen[1] - end[1], seen[2] - end[2])
-            else:
-                err = self._lateral_error(seen)
-                if self._widths is not None:
-                    err = self._dead_band(err)
-            k = h * p.visual_gain_per_s
-            c = self._corr
-            corr = (c[0] - k * err[0], c[1] - k * err[1], c[2] - k * err[2])
-            norm = math.sqrt(_dot(corr, corr))
-            if norm > p.max_correction_m:
-                s = p.max_correction_m / norm
-                corr = (corr[0] * s, corr[1] * s, corr[2] * s)
-            self._corr = corr
-
-        # Slow drift of the aim: an Ornstein-Uhlenbeck process, exact for any step.
-        if p.drift_rms_m > 0.0:
-            decay, kick = self._drift_decay, self._drift_kick
-            # Three standard normal draws from a block (one generator call per block).
-            if self._normal_i + 3 > len(self._normal_block):
-                self._normal_block = self._rng.standard_normal(3 * 1024).tolist()
-                self._normal_i = 0
-            i = self._normal_i
-            self._normal_i = i + 3
-            z = self._normal_block
-            d = self._drift
-            self._drift = (
-                d[0] * decay + kick * z[i],
-                d[1] * decay + kick * z[i + 1],
-                d[2] * decay + kick * z[i + 2],
-            )
-
-        # The hand: m x'' = k (intent - x) - c x' + F_device + F_tremor (semi-implicit Euler).
-        # Defaults (0.2 kg, 200 N/m, 10 N·s/m, damping ratio ~0.8) sit in the range
-        # identified for hands holding haptic grips: e.g. van Beek et al. 2015 (Sci. Rep.
-        # 5:18004) fit ~0.55 kg, ~6.5 N·s/m, ~135 N/m for the whole arm at a handle;
-        # a relaxed pen-hold grip (Israr, Choi & Tan 2006) is lighter, so less mass here.
-        self.t_s += h
-        # The intent (_intent / _point_at): path point + correction + drift.
-        if has_path:
-            j = self._seg_j
-            pa, pd, u = self._pts[j], self._dirs[j], self._s_m - self._s_vertex[j]
-            pt: Vec3 = (pa[0] + pd[0] * u, pa[1] + pd[1] * u, pa[2] + pd[2] * u)
-        else:
-            pt = self._pts[0]
-        c, d = self._corr, self._drift
-        target0 = pt[0] + c[0] + d[0]
-        target1 = pt[1] + c[1] + d[1]
-        target2 = pt[2] + c[2] + d[2]
-        if p.tremor_rms_m > 0.0:
-            if h == self._tremor_h and self._tremor_i < len(self._tremor_block):
-                tr = self._tremor_block[self._tremor_i]
-                self._tremor_i += 1
-                tr0, tr1, tr2 = tr[0], tr[1], tr[2]
-            else:
-                tr0, tr1, tr2 = self._tremor_next(h)
-        else:
-            tr0 = tr1 = tr2 = 0.0
-        k_h, c_h, m_h = p.hand_stiffness_n_per_m, p.hand_damping_ns_per_m, p.hand_mass_kg
-        x, v = self._x, self._v
-        v0 = v[0] + h * (k_h * (target0 - x[0]) - c_h * v[0] + f[0] + tr0) / m_h
-        v1 = v[1] + h * (k_h * (target1 - x[1]) - c_h * v[1] + f[1] + tr1) / m_h
-        v2 = v[2] + h * (k_h * (target2 - x[2]) - c_h * v[2] + f[2] + tr2) / m_h
-        self._v = (v0, v1, v2)
-        self._x = (x[0] + h * v0, x[1] + h * v1, x[2] + h * v2)
+        return int(clips)
 
     def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
         """Apply a mechanical stop: clip the hand to the box, stop motion into the walls.
@@ -955,11 +909,11 @@ class OperatorModel:
         Returns:
             True when the hand was outside the box and has been clipped.
         """
-        x = self._x
+        x = self.position_vec3
         lo, hi = lo_in_device, hi_in_device
         if lo[0] <= x[0] <= hi[0] and lo[1] <= x[1] <= hi[1] and lo[2] <= x[2] <= hi[2]:
             return False
-        xs, vs = list(x), list(self._v)
+        xs, vs = list(x), self._st[_k.V : _k.V + 3].tolist()
         for i in range(3):
             if xs[i] < lo[i]:
                 xs[i] = float(lo[i])
@@ -968,8 +922,8 @@ class OperatorModel:
             elif xs[i] > hi[i]:
                 xs[i] = float(hi[i])
                 vs[i] = min(vs[i], 0.0)
-        self._x = (xs[0], xs[1], xs[2])
-        self._v = (vs[0], vs[1], vs[2])
+        self._st[_k.X : _k.X + 3] = xs
+        self._st[_k.V : _k.V + 3] = vs
         return True
 
 

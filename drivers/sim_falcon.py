@@ -246,6 +246,10 @@ class SimFalcon:
         )
         self._t0_s: float | None = None  # time base of the step grid
         self._steps_done = 0
+        # The longest gap simulated, in internal steps.
+        self._max_steps = math.floor(self.max_gap_s / self.substep_s + 1e-9)
+        # The hand when it is an operator model (its compiled fast path), else None.
+        self._operator: OperatorModel | None = None
         self._last_now_s: float | None = None
         if hand is not None:
             self.attach_operator(hand)
@@ -292,25 +296,53 @@ class SimFalcon:
         """
         if self.info.state is not LinkState.CONNECTED:
             raise DeviceError("simulated Falcon is not open: call open() first")
-        f = _floats3(force_n, "force_n")
+        if type(force_n) is np.ndarray and force_n.shape == (3,):
+            c = force_n.tolist()  # the hot path: one call, no intermediate array
+            f = (float(c[0]), float(c[1]), float(c[2]))
+        else:
+            f = _floats3(force_n, "force_n")
         if not math.isfinite(now_s):
             raise SimFalconError(f"now_s: must be finite, got {now_s!r}")
-        if self._last_now_s is not None and now_s < self._last_now_s:
-            raise SimFalconError(
-                f"now_s: went backwards ({now_s!r} < previous {self._last_now_s!r})"
-            )
+        now = float(now_s)
+        last = self._last_now_s
+        if last is not None and now < last:
+            raise SimFalconError(f"now_s: went backwards ({now_s!r} < previous {last!r})")
 
-        if self._t0_s is None:
-            self._t0_s = float(now_s)
+        position: FloatArray | None = None
+        t0 = self._t0_s
+        if t0 is None:
+            self._t0_s = now
             self._steps_done = 0
         else:
-            self._advance_to(float(now_s))
-        self._update_rate(float(now_s))
-        self._last_now_s = float(now_s)
-        self._force_n = self._condition_force(f)
-        return HapticReading(
-            position_m=self.position_in_device, buttons=self.buttons, homed=True, t_s=now_s
-        )
+            # Integer step counts on a fixed grid: no drift from summing floats, and the
+            # same trajectory whatever the spacing of the calls.
+            target = math.floor((now - t0) / self.substep_s + 1e-9)
+            op = self._operator
+            if op is not None and target - self._steps_done <= self._max_steps:
+                # The hot path (no pause to skip): force and tip are validated float
+                # tuples; the operator's kernel writes the clipped grip position.
+                position = np.empty(3)
+                self.clip_count += op.step_validated(
+                    target - self._steps_done, self.substep_s, self._force_n,
+                    self._tip_in_device, self._lo_t, self._hi_t, position,
+                )  # fmt: skip
+                if target > self._steps_done:
+                    self._steps_done = target
+            else:
+                position = self._advance_to(now)
+            if last is not None and now > last:
+                rates, rate = self.info.rates_hz, 1.0 / (now - last)
+                old = rates.get("exchange")
+                # A short moving average so the console shows a steady number.
+                rates["exchange"] = rate if old is None else old + 0.05 * (rate - old)
+        self._last_now_s = now
+        # The force acts from now until the next exchange: clamp it to the device limit.
+        # (A non-finite entry makes the norm non-finite too, so one test covers both.)
+        norm = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        self._force_n = f if norm <= self.max_force_n else self._condition_force(f)
+        if position is None:
+            position = self.position_in_device
+        return HapticReading(position, self.buttons, True, now_s)
 
     # --- simulation -----------------------------------------------------------
 
@@ -334,6 +366,7 @@ class SimFalcon:
         if self._hand is not None:
             self._rest_m = self._hand.position_in_device
         self._hand = hand
+        self._operator = hand if isinstance(hand, OperatorModel) else None
 
     @property
     def hand(self) -> Hand | None:
@@ -389,6 +422,7 @@ class SimFalcon:
         return self._t0_s + self._steps_done * self.substep_s
 
     def _condition_force(self, f: tuple[float, float, float]) -> tuple[float, float, float]:
+        """``f`` (N) made safe to render: zero if not finite, clamped to ``max_force_n``."""
         if not (math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])):
             self.nan_force_count += 1
             return (0.0, 0.0, 0.0)
@@ -399,40 +433,40 @@ class SimFalcon:
             return (f[0] * s, f[1] * s, f[2] * s)
         return f
 
-    def _advance_to(self, now_s: float) -> None:
+    def _advance_to(self, now_s: float) -> FloatArray | None:
+        """Advance the hand over the internal steps up to ``now_s`` (on the step grid).
+
+        Returns:
+            (3,) the grip position after the steps, in the workspace, device frame,
+            metres, when the hand is an operator model (its kernel writes it); else None.
+        """
         assert self._t0_s is not None
         # Integer step counts on a fixed grid: no drift from summing floats, and the
         # same trajectory whatever the spacing of the calls.
         target = math.floor((now_s - self._t0_s) / self.substep_s + 1e-9)
         n = target - self._steps_done
-        max_steps = math.floor(self.max_gap_s / self.substep_s + 1e-9)
-        if n > max_steps:
-            skipped = n - max_steps
+        if n > self._max_steps:
+            skipped = n - self._max_steps
             self._t0_s += skipped * self.substep_s
             self.skipped_s += skipped * self.substep_s
-            n = max_steps
+            n = self._max_steps
             target = self._steps_done + n
+        op = self._operator
+        if op is not None:
+            # Force and tip are already validated float tuples; the operator's kernel
+            # writes the clipped grip position into a fresh array.
+            position = np.empty(3, dtype=np.float64)
+            self.clip_count += op.step_validated(
+                n, self.substep_s, self._force_n, self._tip_in_device, self._lo_t, self._hi_t,
+                position,
+            )  # fmt: skip
+            self._steps_done = max(target, self._steps_done)
+            return position
         hand = self._hand
-        if isinstance(hand, OperatorModel):
-            # The hot path: force and tip are already validated float tuples.
-            self.clip_count += hand.step_validated(
-                n, self.substep_s, self._force_n, self._tip_in_device, self._lo_t, self._hi_t
-            )
-            n = 0
         for _ in range(max(n, 0)):
             if hand is not None:
                 hand.step(self.substep_s, self._force_n, self._tip_in_device)
                 if hand.constrain(self._lo_t, self._hi_t):
                     self.clip_count += 1
         self._steps_done = max(target, self._steps_done)
-
-    def _update_rate(self, now_s: float) -> None:
-        if self._last_now_s is None:
-            return
-        dt = now_s - self._last_now_s
-        if dt <= 0.0:
-            return
-        rate = 1.0 / dt
-        old = self.info.rates_hz.get("exchange")
-        # A short moving average so the console shows a steady number.
-        self.info.rates_hz["exchange"] = rate if old is None else old + 0.05 * (rate - old)
+        return None

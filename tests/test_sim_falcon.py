@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,7 +12,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from drivers.base import DeviceError, HapticDevice, LinkState
-from drivers.operator_model import OperatorModel, OperatorModelError, OperatorParams
+from drivers.operator_model import (
+    TELEOPERATOR,
+    OperatorModel,
+    OperatorModelError,
+    OperatorParams,
+)
 from drivers.sim_falcon import (
     FALCON_CENTRE_IN_DEVICE,
     ScriptedHand,
@@ -253,7 +259,7 @@ def test_slowing_law_is_bounded_and_monotone(along: float, lateral: float, extra
 # --- the simulated Falcon ------------------------------------------------------------
 
 
-def open_falcon(hand: object = None, **kwargs: float) -> SimFalcon:
+def open_falcon(hand: object = None, **kwargs: Any) -> SimFalcon:
     dev = SimFalcon(hand, **kwargs)  # type: ignore[arg-type]
     dev.open()
     return dev
@@ -458,11 +464,57 @@ def test_widths_are_validated() -> None:
 
 def test_precomputed_tremor_is_the_tremor_force() -> None:
     op = OperatorModel(PATH_X, OperatorParams(drift_rms_m=0.0), seed=4)
-    for k in range(1, 2500):  # across more than two blocks
-        op.t_s = k * 1e-3
-        got = op._tremor_next(1e-3)
-        if k in (1, 1023, 1024, 1025, 2049):
-            np.testing.assert_allclose(got, op.tremor_force_n(k * 1e-3), atol=1e-12)
+    block = op._tremor_block(0.5, 1e-3)  # one numpy evaluation of 1024 steps
+    assert block.shape == (1024, 3)
+    for k in (0, 1, 511, 1023):
+        np.testing.assert_allclose(block[k], op.tremor_force_n(0.5 + k * 1e-3), atol=1e-12)
+
+
+def test_tremor_blocks_are_consumed_in_order_across_refills() -> None:
+    # No drift, no view, no force: the hand is the tremor filtered by its mechanics, so
+    # it must match the same hand driven by a per-step evaluation of the sinusoids
+    # (plain Python here) across two refills of the kernel's 1024-step block.
+    p = OperatorParams(drift_rms_m=0.0, tremor_rms_m=2e-4)
+    op = OperatorModel([[0.0, 0.0, 0.125]], p, seed=9)
+    x, v, t = [0.0, 0.0, 0.125], [0.0, 0.0, 0.0], 0.0
+    k_h, c_h, m_h = p.hand_stiffness_n_per_m, p.hand_damping_ns_per_m, p.hand_mass_kg
+    for _ in range(2100):
+        got = op.step(1e-3, np.zeros(3))
+        t += 1e-3
+        tr = op.tremor_force_n(t)
+        for a in range(3):
+            target = 0.125 if a == 2 else 0.0
+            v[a] = v[a] + 1e-3 * (k_h * (target - x[a]) - c_h * v[a] + tr[a]) / m_h
+            x[a] = x[a] + 1e-3 * v[a]
+    np.testing.assert_allclose(got, x, rtol=0.0, atol=1e-12)
+    assert np.abs(np.array(x) - [0.0, 0.0, 0.125]).max() > 1e-5  # it did tremble
+
+
+def test_sim_falcon_matches_the_pre_kernel_model_bit_for_bit() -> None:
+    # Pinned from the Python operator model and Falcon before the per-step arithmetic
+    # was compiled (drivers/operator_kernels.py): TELEOPERATOR (tremor and drift, both
+    # refilled), a narrow path with widths and a vertical, the tip shown every 20 ms,
+    # irregular call spacing, and a box small enough to clip.
+    op = OperatorModel(
+        PATH_STEP, TELEOPERATOR, seed=3, width_m=WIDTH_STEP, up_in_device=(0.0, 1.0, 0.0)
+    )
+    dev = open_falcon(op, centre_in_device=(0.0, 0.012, 0.125), half_extent_m=0.021)
+    t = 0.0
+    for k in range(3000):
+        t += 1e-3 if k % 7 else 2.5e-3
+        if k % 20 == 0:
+            dev.observe_tip(dev.position_in_device + np.array([0.0, 0.002, -0.001]), t)
+        f = np.array([0.5 * np.sin(k * 3e-3), -3.0 if (k // 400) % 2 else 2.0, 0.2])
+        r = dev.exchange(f, t)
+    assert r.position_m.tolist() == [
+        0.015867624853188166,
+        -0.009000000000000001,
+        0.12212102324855312,
+    ]
+    assert op.velocity_in_device.tolist() == [0.030623527715573542, 0.0, 0.008386054247993591]
+    assert dev.clip_count == 1505
+    assert op.progress == 0.7544109603569071
+    assert op.t_s == 3.64099999999971
 
 
 def test_validated_fast_path_is_step_then_constrain_exactly() -> None:
