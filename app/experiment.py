@@ -166,7 +166,8 @@ class TrialResult:
         time_s: per area and "total", seconds (NaN where not reached).
         accuracy_cm: per area and "total" (sum of area means), centimetres.
         collisions: arm samples at which the measured arm penetrated a wall.
-        min_distance_m: smallest signed distance of the measured arm to any wall, metres.
+        min_distance_m: smallest signed distance of the measured arm to any wall, metres
+            (exact below CHECK_REACH_M, else a lower bound).
         trace: arm-rate samples for the plots: t_s, tip_in_base (M, 3), force_n (M,),
             spread_m (M,) (the gripper's mean spread), lateral force (M,), newtons.
         wall_time_s: how long the trial took to compute, seconds.
@@ -193,33 +194,30 @@ def _sections(asm: Assembly) -> tuple[tuple[str, str, str], ...]:
     return SECTIONS_DEFAULT
 
 
-# The measured arm is checked against the walls within this distance (the closest
-# approach reported; a negative distance is a collision).
-CHECK_REACH_M = 0.02
+# The measured arm is checked exactly (an FCL query) whenever it may be this close to a
+# wall; a negative distance is a collision. Farther, the closest approach is recorded
+# as its lower bound (see _lower_bound).
+CHECK_REACH_M = 0.005
 
 
-def _may_be_within(
-    result: StepResult | None,
-    seg_measured: np.ndarray,
-    reach_m: float,
-    step_reach_m: float,
-    margin_m: float,
-) -> bool:
-    """False only when the measured capsules are surely farther than ``reach_m`` from
-    every obstacle, so that the collision query can be skipped.
+def _lower_bound(
+    result: StepResult | None, seg_measured: np.ndarray, step_reach_m: float, margin_m: float
+) -> float:
+    """A lower bound on the measured capsules' distance to every obstacle, metres.
 
     The latest step's prediction had its nearest pair at ``min_distance_m`` (inf:
-    nothing within the step's own reach ``step_reach_m``, which is then a lower bound);
+    nothing within the step's own reach ``step_reach_m``, which is then the bound);
     every point of a measured capsule axis lies within the largest end-point
-    displacement of the predicted one (same radii), so its distance is at least the
-    predicted one minus that displacement. ``margin_m`` covers the first-order error of
-    the step's followed distances.
+    displacement of the predicted one (same radii), and distance is 1-Lipschitz in
+    position, so the measured distance is at least the predicted one minus that
+    displacement. ``margin_m`` covers the error of the step's followed distances
+    (at most twice the re-query distance). -inf before the first step.
     """
     if result is None:
-        return True
+        return -math.inf
     lower = min(result.min_distance_m, step_reach_m)
     shift = float(np.abs(seg_measured - result.pose.segments_in_base).max()) * math.sqrt(3.0)
-    return lower - shift - margin_m < reach_m
+    return lower - shift - margin_m
 
 
 def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> TrialResult:
@@ -252,7 +250,7 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
 
     world = asm.controller.world
     step_reach = asm.controller.reach_m(runner.source)
-    margin = asm.controller.config.requery_m + 1e-3
+    margin = 2.0 * asm.controller.config.requery_m + 1e-3
     ts: list[float] = []
     tips: list[np.ndarray] = []
     forces: list[float] = []
@@ -272,13 +270,15 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
             return
         pose = forward(asm.arm, reading.q_rad)
         res = last["result"]
-        if _may_be_within(res, pose.segments_in_base, CHECK_REACH_M, step_reach, margin):
+        bound = _lower_bound(res, pose.segments_in_base, step_reach, margin)
+        if bound < CHECK_REACH_M:
             prox = world.query(pose.segments_in_base, pose.radii_m, CHECK_REACH_M)
-            if len(prox):
-                d = float(prox.signed_distance_m.min())
-                min_d = min(min_d, d)
-                if d < 0.0:
-                    collisions += 1
+            d = float(prox.signed_distance_m.min()) if len(prox) else CHECK_REACH_M
+            min_d = min(min_d, d)
+            if d < 0.0:
+                collisions += 1
+        else:
+            min_d = min(min_d, bound)
         ts.append(t - t_begin)
         tips.append(np.array(pose.tip_in_base))
         if res is not None:

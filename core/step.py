@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -248,33 +248,63 @@ def _unpack_pairs(pf: FloatArray, pi: IntArray) -> Proximity:
     )
 
 
-@dataclass(frozen=True)
 class ProximityCache:
     """The components' last collision queries and what is needed to follow their pairs.
 
     Components are queried at different ticks, so each row of ``segments_in_base`` is
-    its component's capsule axis *at that component's last query*.
+    its component's capsule axis *at that component's last query*. Held packed (the
+    step kernel's layout); :attr:`proximity` and :attr:`witness_t` are views built on
+    first use.
 
-    Attributes:
+    Args:
         segments_in_base: (C, 2, 3) each component's capsule axis at its last query.
         proximity: pairs found within ``reach + requery_m`` at those queries, sorted by
             component.
         witness_t: (P,) parameter in [0, 1] of each pair's witness point on its axis.
     """
 
-    segments_in_base: FloatArray
-    proximity: Proximity
-    witness_t: FloatArray
-    _pf: FloatArray = field(init=False, repr=False, compare=False)
-    _pi: IntArray = field(init=False, repr=False, compare=False)
+    __slots__ = ("_pf", "_pi", "_prox", "segments_in_base")
 
-    def __post_init__(self) -> None:
-        seg = np.array(self.segments_in_base, dtype=np.float64)
-        seg.flags.writeable = False
-        object.__setattr__(self, "segments_in_base", seg)
-        pf, pi = _pack_pairs(self.proximity, self.witness_t)
-        object.__setattr__(self, "_pf", pf)
-        object.__setattr__(self, "_pi", pi)
+    def __init__(
+        self, segments_in_base: FloatArray, proximity: Proximity, witness_t: FloatArray
+    ) -> None:
+        pf, pi = _pack_pairs(proximity, witness_t)
+        self._set(np.array(segments_in_base, dtype=np.float64), pf, pi)
+        self._prox: Proximity | None = None
+
+    @classmethod
+    def packed(cls, segments_in_base: FloatArray, pf: FloatArray, pi: IntArray) -> ProximityCache:
+        """A cache over packed rows (P, 14) and (P, 2) (see ``_PF_*``); takes ownership."""
+        cache = cls.__new__(cls)
+        cache._set(segments_in_base, pf, pi)
+        cache._prox = None
+        return cache
+
+    def _set(self, seg: FloatArray, pf: FloatArray, pi: IntArray) -> None:
+        for a in (seg, pf, pi):
+            a.flags.writeable = False
+        self.segments_in_base = seg
+        self._pf = pf
+        self._pi = pi
+
+    @property
+    def proximity(self) -> Proximity:
+        if self._prox is None:
+            self._prox = _unpack_pairs(self._pf, self._pi)
+        return self._prox
+
+    @property
+    def witness_t(self) -> FloatArray:
+        return self._pf[:, _PF_T]
+
+
+def _as3_floats(p: Any) -> tuple[float, float, float]:
+    """Three floats from a sequence of 3 numbers (ValueError naming ``p_in_device``)."""
+    try:
+        x, y, z = (float(v) for v in p)
+    except (TypeError, ValueError):
+        raise ValueError(f"p_in_device: must be 3 numbers, got {p!r}") from None
+    return x, y, z
 
 
 def _frozen(a: FloatArray) -> FloatArray:
@@ -282,9 +312,8 @@ def _frozen(a: FloatArray) -> FloatArray:
     return a
 
 
-@dataclass(frozen=True)
 class ControlState:
-    """What one step hands to the next.
+    """What one step hands to the next (read-only by convention; arrays are read-only).
 
     Attributes:
         q_base_rad: (3,) joint angles the next inverse kinematics starts from:
@@ -295,10 +324,19 @@ class ControlState:
         cache: the components' last proximity queries, or None.
     """
 
-    q_base_rad: FloatArray
-    centres_in_base: FloatArray | None = None
-    velocity_mps: FloatArray = field(default_factory=lambda: _frozen(np.zeros((3, 3))))
-    cache: ProximityCache | None = None
+    __slots__ = ("cache", "centres_in_base", "q_base_rad", "velocity_mps")
+
+    def __init__(
+        self,
+        q_base_rad: FloatArray,
+        centres_in_base: FloatArray | None = None,
+        velocity_mps: FloatArray | None = None,
+        cache: ProximityCache | None = None,
+    ) -> None:
+        self.q_base_rad = q_base_rad
+        self.centres_in_base = centres_in_base
+        self.velocity_mps = _frozen(np.zeros((3, 3))) if velocity_mps is None else velocity_mps
+        self.cache = cache
 
 
 # Layout of the step kernel's float record (C = 3 components, K obstacles).
@@ -661,6 +699,80 @@ def _forces_py(
     return comp_force, force, dev
 
 
+def _merge_py(
+    seg: FloatArray,
+    old_seg: FloatArray,
+    cpf: FloatArray,
+    cpi: IntArray,
+    mask: int,
+    sub: IntArray,
+    comp: IntArray,
+    obst: IntArray,
+    p_c: FloatArray,
+    p_k: FloatArray,
+    dist: FloatArray,
+    sep: FloatArray,
+    normal: FloatArray,
+) -> tuple[FloatArray, FloatArray, IntArray]:
+    """A cache's arrays after re-querying the components in ``mask``.
+
+    The cached rows of the other components, and the fresh pairs (``comp`` indexes
+    ``sub``; sorted by it) with their witness parameters on ``seg``, merged in
+    component order (stable: each component's rows keep their order).
+
+    Returns:
+        (segments (C, 2, 3): ``seg`` for the re-queried components, else ``old_seg``;
+        rows (P, 14); rows (P, 2)).
+    """
+    n_c = seg.shape[0]
+    segs = np.empty((n_c, 2, 3), dtype=np.float64)
+    for c in range(n_c):
+        fresh = (mask >> c) & 1
+        for e in range(2):
+            for j in range(3):
+                segs[c, e, j] = seg[c, e, j] if fresh else old_seg[c, e, j]
+    n_old = 0
+    for i in range(cpi.shape[0]):
+        if not (mask >> cpi[i, 0]) & 1:
+            n_old += 1
+    n_new = comp.shape[0]
+    pf = np.empty((n_old + n_new, _PF_CACHE), dtype=np.float64)
+    pi = np.empty((n_old + n_new, 2), dtype=np.int64)
+    m = 0
+    i_old = 0
+    i_new = 0
+    for c in range(n_c):
+        if (mask >> c) & 1:
+            while i_new < n_new and sub[comp[i_new]] == c:
+                a0, a1, a2 = seg[c, 0, 0], seg[c, 0, 1], seg[c, 0, 2]
+                b0, b1, b2 = seg[c, 1, 0] - a0, seg[c, 1, 1] - a1, seg[c, 1, 2] - a2
+                len2 = b0 * b0 + b1 * b1 + b2 * b2
+                t = (
+                    (p_c[i_new, 0] - a0) * b0 + (p_c[i_new, 1] - a1) * b1
+                    + (p_c[i_new, 2] - a2) * b2
+                ) / max(len2, 1e-18)  # fmt: skip
+                for j in range(3):
+                    pf[m, _PF_PC + j] = p_c[i_new, j]
+                    pf[m, _PF_PK + j] = p_k[i_new, j]
+                    pf[m, _PF_SEP + j] = sep[i_new, j]
+                    pf[m, _PF_N + j] = normal[i_new, j]
+                pf[m, _PF_D] = dist[i_new]
+                pf[m, _PF_T] = min(max(t, 0.0), 1.0)
+                pi[m, 0] = c
+                pi[m, 1] = obst[i_new]
+                m += 1
+                i_new += 1
+        while i_old < cpi.shape[0] and cpi[i_old, 0] == c:
+            if not (mask >> c) & 1:
+                for j in range(_PF_CACHE):
+                    pf[m, j] = cpf[i_old, j]
+                pi[m, 0] = c
+                pi[m, 1] = cpi[i_old, 1]
+                m += 1
+            i_old += 1
+    return segs, pf, pi
+
+
 def _put3_py(out: FloatArray, at: int, a: FloatArray) -> None:
     """Write a (C, 3) or (3,) array into ``out[at:]``, row by row."""
     flat = a.reshape(-1)
@@ -675,23 +787,23 @@ def _step_py(
     pz: float,
     has_hint: bool,
     hint: float,
-    cfg: FloatArray,
-    g: FloatArray,
     seg_old: FloatArray,
     cpf: FloatArray,
     cpi: IntArray,
     has_cache: bool,
-    reach_m: float,
     prev_centres: FloatArray,
     velocity: FloatArray,
     has_prev: bool,
     dt_s: float,
+    rec: FloatArray,
+    reach_m: float,
+    cfg: FloatArray,
+    g: FloatArray,
     tau_obstacle_m: FloatArray,
     sigma_obstacle_m: FloatArray,
     spread_mode: int,
     sigma_static: float,
     fz: tuple[Any, ...],
-    rec: FloatArray,
 ) -> tuple[int, int, int, FloatArray, IntArray]:
     """One step in phases, writing the record ``rec`` (layout ``_O_*``).
 
@@ -778,6 +890,7 @@ _follow = compile_kernel(_follow_py)
 _motion = compile_kernel(_motion_py)
 _forces = compile_kernel(_forces_py)
 _put3 = compile_kernel(_put3_py)
+_merge = compile_kernel(_merge_py)
 _fuzzy_kernel = loop_kernel()
 _step = compile_kernel(_step_py)
 
@@ -869,7 +982,13 @@ class Controller:
         self._no_pi = np.zeros((0, 2), dtype=np.int64)
         self._no_pi.flags.writeable = False
         self._no_c3 = _frozen(np.zeros((self._n, 3)))
-        self._specs: dict[int, tuple[SpreadSource, int, float, tuple[Any, ...]]] = {}
+        self._last_source: SpreadSource | None = None
+        self._last_constants: tuple[Any, ...] = ()
+        # Component indices of each re-query mask.
+        self._subsets = [
+            np.array([c for c in range(self._n) if m >> c & 1], dtype=np.int64)
+            for m in range(1 << self._n)
+        ]
         # The compiled path needs numba and C = 3 (the arm the kinematics kernels know).
         self._k = _kernels() if self._n == 3 else {}
 
@@ -943,35 +1062,19 @@ class Controller:
         Each re-queried component gets every pair within ``reach_m + requery_m`` of its
         capsule now; the other components keep their cached pairs and query poses.
         """
-        n_c = self._n
-        sub = [c for c in range(n_c) if mask >> c & 1]
-        radii = self.arm._radii
-        wide = self.world.query(seg[sub], radii[sub], reach_m + self.config.requery_m)
-        if len(sub) < n_c:
-            wide = replace(wide, component=np.asarray(sub, dtype=np.int64)[wide.component])
-        t_new = _witness_t(seg, wide)
-        if cache is None or len(sub) == n_c:
-            return ProximityCache(seg, wide, t_new)
-        old = cache.proximity
-        keep = np.flatnonzero(((mask >> old.component) & 1) == 0)
-        comp = np.concatenate([old.component[keep], wide.component])
-        order = np.argsort(comp, kind="stable")
-
-        def pick(a: NDArray[Any], b: NDArray[Any]) -> NDArray[Any]:
-            return np.concatenate([a[keep], b])[order]
-
-        merged = Proximity(
-            component=comp[order],
-            obstacle=pick(old.obstacle, wide.obstacle),
-            p_component=pick(old.p_component, wide.p_component),
-            p_obstacle=pick(old.p_obstacle, wide.p_obstacle),
-            signed_distance_m=pick(old.signed_distance_m, wide.signed_distance_m),
-            separation=pick(old.separation, wide.separation),
-            normal=pick(old.normal, wide.normal),
+        sub = self._subsets[mask]
+        wide = self.world.query(seg[sub], self.arm._radii[sub], reach_m + self.config.requery_m)
+        old_seg, cpf, cpi = (
+            (self._no_seg, self._no_pf, self._no_pi)
+            if cache is None
+            else (cache.segments_in_base, cache._pf, cache._pi)
         )
-        segs = np.array(cache.segments_in_base)
-        segs[sub] = seg[sub]
-        return ProximityCache(segs, merged, pick(cache.witness_t, t_new))
+        segs, pf, pi = _merge(
+            seg, old_seg, cpf, cpi, mask, sub, wide.component, wide.obstacle,
+            wide.p_component, wide.p_obstacle, wide.signed_distance_m, wide.separation,
+            wide.normal,
+        )  # fmt: skip
+        return ProximityCache.packed(segs, pf, pi)
 
     def step(
         self,
@@ -1002,17 +1105,19 @@ class Controller:
             return self._step_compiled(state, p_in_device, dt_s, source, q_measured_rad)
         return self._step_reference(state, p_in_device, dt_s, source, q_measured_rad)
 
-    def _spec(self, source: SpreadSource) -> tuple[int, float, tuple[Any, ...]]:
-        """The step kernel's spread arguments for ``source`` (remembered per source)."""
-        entry = self._specs.get(id(source))
-        if entry is None or entry[0] is not source:
-            get = getattr(source, "kernel_spec", None)
-            mode, sigma, fz = get() if get is not None else (_SPREAD_FROM_PYTHON, 0.0, None)
-            if len(self._specs) > 64:
-                self._specs.clear()
-            entry = (source, int(mode), float(sigma), _dummy_fuzzy_args() if fz is None else fz)
-            self._specs[id(source)] = entry
-        return entry[1], entry[2], entry[3]
+    def _constants(self, source: SpreadSource) -> tuple[Any, ...]:
+        """The step kernel's trailing arguments for ``source`` (the last one is kept)."""
+        if source is self._last_source:
+            return self._last_constants
+        get = getattr(source, "kernel_spec", None)
+        mode, sigma, fz = get() if get is not None else (_SPREAD_FROM_PYTHON, 0.0, None)
+        constants = (
+            self.reach_m(source), self._cfg, self.arm.packed, self.tau_obstacle_m,
+            self.sigma_obstacle_m, int(mode), float(sigma),
+            _dummy_fuzzy_args() if fz is None else fz,
+        )  # fmt: skip
+        self._last_source, self._last_constants = source, constants
+        return constants
 
     def _step_compiled(
         self,
@@ -1023,44 +1128,46 @@ class Controller:
         q_measured_rad: FloatArray | None,
     ) -> tuple[StepResult, ControlState]:
         """:meth:`step` through the step kernel (one call on most ticks)."""
-        p = p_in_device
-        if len(p) != 3:
-            raise ValueError(f"p_in_device: must be 3 numbers, got {p!r}")
-        px, py, pz = float(p[0]), float(p[1]), float(p[2])
-        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
-            raise ValueError(f"p_in_device: must be finite, got {p!r}")
+        try:
+            px, py, pz = p_in_device.tolist()
+        except (AttributeError, TypeError, ValueError):
+            px, py, pz = _as3_floats(p_in_device)
         q_base = state.q_base_rad if q_measured_rad is None else q_measured_rad
         hint = float(q_base[0])
-        if not math.isfinite(hint):
-            raise ValueError(f"q_hint_rad: yaw must be finite, got {hint}")
-        mode, sigma, fz = self._spec(source)
-        reach = self.reach_m(source)
+        if not math.isfinite(px + py + pz + hint):
+            raise ValueError(
+                f"p_in_device, q_hint_rad: must be finite, got {[px, py, pz]} and yaw {hint}"
+            )
+        constants = self._constants(source)
         cache = state.cache
         prev = state.centres_in_base
         rec = np.empty(_O_SIZE)
-        args = (
-            px, py, pz, True, hint, self._cfg, self.arm.packed,
-            self._no_seg if cache is None else cache.segments_in_base,
-            self._no_pf if cache is None else cache._pf,
-            self._no_pi if cache is None else cache._pi,
-            cache is not None, reach,
+        if cache is None:
+            seg_old, cpf, cpi = self._no_seg, self._no_pf, self._no_pi
+        else:
+            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
+        moving = (
             self._no_c3 if prev is None else prev, state.velocity_mps, prev is not None,
-            float(dt_s), self.tau_obstacle_m, self.sigma_obstacle_m, mode, sigma, fz, rec,
+            float(dt_s), rec,
         )  # fmt: skip
-        status, code, mask, pf, pi = _step(0, *args)
+        status, code, mask, pf, pi = _step(
+            0, px, py, pz, True, hint, seg_old, cpf, cpi, cache is not None, *moving, *constants
+        )
         queried = status == 1
         if queried:
             seg = rec[_O_SEG : _O_SEG + 18].reshape(3, 2, 3)
-            cache = self.requery(cache, seg, mask, reach)
-            args = (*args[:7], cache.segments_in_base, cache._pf, cache._pi, True, *args[11:])
-            status, _, _, pf, pi = _step(1, *args)
+            cache = self.requery(cache, seg, mask, constants[0])
+            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
+            status, _, _, pf, pi = _step(
+                1, px, py, pz, True, hint, seg_old, cpf, cpi, True, *moving, *constants
+            )
         if status == 2:
             spread = source.spreads(
                 rec[_O_DIST : _O_DIST + 9].reshape(3, 3),
                 np.abs(rec[_O_VEL : _O_VEL + 9].reshape(3, 3)),
             )
             rec[_O_SPREAD : _O_SPREAD + 9] = np.asarray(spread, dtype=np.float64).reshape(-1)
-            _step(2, *args)
+            _step(2, px, py, pz, True, hint, seg_old, cpf, cpi, True, *moving, *constants)
         pf.flags.writeable = False
         pi.flags.writeable = False
         result = StepResult(rec, code, pf, pi, self.arm, queried)
