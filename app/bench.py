@@ -154,6 +154,12 @@ def _loop(opts: BenchOptions) -> dict[str, Any]:
     return section_loop(opts)
 
 
+def _headless(opts: BenchOptions) -> dict[str, Any]:
+    from app.bench_headless import section_headless
+
+    return section_headless(opts)
+
+
 def _console(opts: BenchOptions) -> dict[str, Any]:
     from app.bench_console import section_console
 
@@ -166,6 +172,7 @@ SECTIONS: dict[str, Callable[[BenchOptions], dict[str, Any]]] = {
     "fuzzy": bench_fuzzy,
     "step": _step,
     "loop": _loop,
+    "headless": _headless,
     "console": _console,
 }
 

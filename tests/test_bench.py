@@ -32,3 +32,20 @@ def test_bench_quick_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert fig["speedup"] > 1.0  # a benchmark, not a timed test: only the ordering is asserted
     assert "batch9_us" in capsys.readouterr().out
     assert set(bench.SECTIONS) >= {"fuzzy", "step", "loop", "console"}
+
+
+def test_bench_headless_reports_the_real_time_factor(tmp_path: Path) -> None:
+    parser = argparse.ArgumentParser()
+    bench.configure(parser)
+    out = tmp_path / "bench.json"
+    args = ["--quick", "--section", "headless", "--json", str(out)]
+    assert bench.run(parser.parse_args(args)) == 0
+    fig = json.loads(out.read_text())["headless"]
+    for method in ("dynamic", "static"):
+        row = fig[method]
+        assert row["sim_s"] > 5.0  # a whole corridor trial ran (several simulated seconds)
+        # One trial in quick mode: its factor is its own sim / wall (figures are rounded).
+        assert row["real_time_factor"] == pytest.approx(row["sim_s"] / row["wall_s"], rel=1e-2)
+        assert row["tick_us"] == pytest.approx(1000.0 / row["real_time_factor"], rel=1e-2)
+    assert fig["target_x"] == 20.0
+    assert fig["meets_target"] == (fig["real_time_factor"] >= 20.0)
