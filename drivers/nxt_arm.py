@@ -5,8 +5,13 @@ teleoperation (its own ``turn`` polls at 10 Hz and blocks), so the arm is
 servoed on the host: a thread reads the three tacho counters, runs a
 position PD law per joint (:class:`JointServo`) and sends ``run(power)``
 commands, at whatever rate the link allows (USB ≈ 50 Hz, Bluetooth ≈ 10 Hz).
-:class:`drivers.sim_arm.SimArm` runs the very same :class:`JointServo` on
-simulated time, so what is tuned in headless mode is what drives the brick.
+The law itself exists once, as the compiled functions
+:func:`drivers.nxt_kernels.servo_set_target` / :func:`~drivers.nxt_kernels.servo_update`:
+:class:`JointServo` calls them from Python, and :class:`drivers.sim_arm.SimArm`'s
+compiled event loop (:func:`drivers.nxt_kernels.advance_arm`) calls them on
+simulated time, so what is tuned in headless mode is what drives the brick, float
+for float. (SimArm does not use a :class:`JointServo` object; its servo state
+lives in the kernel's arrays.)
 
 nxt-python is imported only when a brick is opened, so the servo law and the
 link profiles can be used without it.
@@ -28,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers import nxt_kernels as nk
 from drivers.base import ArmReading, DeviceError, DeviceInfo, FloatArray, LinkState
 from drivers.nxt_model import MotorMap
 
@@ -38,6 +44,10 @@ class SpecError(ValueError):
 
 class TargetError(ValueError):
     """A joint target is not a finite (3,) array of radians."""
+
+
+class CountsError(ValueError):
+    """Tacho counts given to the servo are not a finite (3,) array of motor degrees."""
 
 
 # ---------------------------------------------------------------- link profiles
@@ -119,6 +129,19 @@ class ServoGains:
             return ServoGains(kp_power_per_deg=0.22, kd_power_per_dps=0.004, dead_zone_deg=3.0)
         return ServoGains()
 
+    def as_array(self) -> FloatArray:
+        """(nk.G_SIZE,) the gains as the servo kernel takes them (``regulated`` as 0.0 / 1.0)."""
+        g = np.zeros(nk.G_SIZE, dtype=np.float64)
+        g[nk.G_KP] = self.kp_power_per_deg
+        g[nk.G_KD] = self.kd_power_per_dps
+        g[nk.G_FRICTION] = self.friction_power
+        g[nk.G_DEAD_ZONE] = self.dead_zone_deg
+        g[nk.G_HOLD_SPEED] = self.hold_speed_dps
+        g[nk.G_MAX_POWER] = self.max_power
+        g[nk.G_SMOOTHING] = self.velocity_smoothing
+        g[nk.G_REGULATED] = 1.0 if self.regulated else 0.0
+        return g
+
 
 @dataclass(frozen=True)
 class MotorCommand:
@@ -129,43 +152,76 @@ class MotorCommand:
     regulated: bool
 
 
+def servo_joint_table(motor_map: MotorMap) -> FloatArray:
+    """(nk.K_SIZE, 3) the servo kernel's per-joint constants for ``motor_map``.
+
+    Rows: gear ratio, direction (±1), home angle (radians) and the target clamp
+    (radians), which stays one motor degree inside the joint limits so that the
+    hold does not fight the stops.
+    """
+    joints = motor_map.joints
+    table = np.zeros((nk.K_SIZE, 3), dtype=np.float64)
+    table[nk.K_GEAR] = [j.gear_ratio for j in joints]
+    table[nk.K_DIRECTION] = [j.direction for j in joints]
+    table[nk.K_HOME] = motor_map.home_q_rad
+    margin_rad = np.array([math.radians(1.0 / j.gear_ratio) for j in joints])
+    table[nk.K_CLIP_LO] = motor_map.lower_rad + margin_rad
+    table[nk.K_CLIP_HI] = motor_map.upper_rad - margin_rad
+    return table
+
+
 class JointServo:
     """Position PD on tacho counts → per-joint motor power commands.
 
-    Counts are whole motor degrees relative to the home pose, in joint order
-    (yaw, shoulder, elbow). Targets are clamped inside the joint limits so the
-    servo never pushes against a hard stop.
+    Counts are motor degrees relative to the home pose, in joint order (yaw,
+    shoulder, elbow). Targets are clamped inside the joint limits so the servo
+    never pushes against a hard stop. The arithmetic is
+    :func:`drivers.nxt_kernels.servo_set_target` and
+    :func:`drivers.nxt_kernels.servo_update`, the same compiled functions
+    :class:`drivers.sim_arm.SimArm` runs; this class holds the state and checks
+    the inputs (the compiled code does not bounds-check).
     """
 
     def __init__(self, motor_map: MotorMap, gains: ServoGains | None = None) -> None:
         self.motor_map = motor_map
         self.gains = gains or ServoGains()
-        self._target_deg = np.zeros(3)
-        self._prev_counts: FloatArray | None = None
+        self._gains_arr = self.gains.as_array()
+        self._joints = servo_joint_table(motor_map)
+        # Rows nk.S_*: target and previous counts (motor deg), filtered speed (motor deg/s).
+        self._servo = np.zeros((nk.S_SIZE, 3), dtype=np.float64)
+        self._has_prev = False
         self._prev_t_s = 0.0
-        self._speed_dps = np.zeros(3)
+        self._cmd = np.zeros((3, nk.C_SIZE), dtype=np.int64)
+        _warm_up_kernels()
 
     @property
     def target_deg(self) -> FloatArray:
         """(3,) target motor angles relative to home, degrees."""
-        return self._target_deg.copy()
+        row: FloatArray = self._servo[nk.S_TARGET_DEG]
+        return row.copy()
 
     @property
     def speed_dps(self) -> FloatArray:
         """(3,) filtered measured motor speeds, degrees per second."""
-        return self._speed_dps.copy()
+        row: FloatArray = self._servo[nk.S_SPEED]
+        return row.copy()
 
     def set_target(self, q_rad: FloatArray) -> None:
-        """Set the (3,) joint target, radians (clamped inside the limits)."""
+        """Set the (3,) joint target, radians (clamped inside the limits).
+
+        Raises:
+            TargetError: ``q_rad`` is not a finite (3,) array; the target is unchanged.
+        """
         q = check_target(q_rad)
-        # Stay one motor degree inside the stops so the hold does not fight them.
-        margin = np.array([math.radians(1.0 / j.gear_ratio) for j in self.motor_map.joints])
-        q = np.clip(q, self.motor_map.lower_rad + margin, self.motor_map.upper_rad - margin)
-        self._target_deg = self.motor_map.joint_to_motor_deg(q)
+        nk.servo_set_target(self._joints, q, self._servo)
 
     def hold(self, counts: Sequence[float]) -> None:
-        """Make the target the given (3,) counts (hold where the arm is)."""
-        self._target_deg = np.asarray(counts, dtype=np.float64).copy()
+        """Make the target the given (3,) counts (hold where the arm is).
+
+        Raises:
+            CountsError: ``counts`` is not a finite (3,) array; the target is unchanged.
+        """
+        self._servo[nk.S_TARGET_DEG] = check_counts(counts)
 
     def update(self, counts: Sequence[float], t_s: float) -> list[MotorCommand]:
         """One servo step.
@@ -176,26 +232,53 @@ class JointServo:
 
         Returns:
             Three commands, joint order.
+
+        Raises:
+            CountsError: ``counts`` is not a finite (3,) array; the state is unchanged.
         """
-        g = self.gains
-        c = np.asarray(counts, dtype=np.float64)
-        if self._prev_counts is not None and t_s > self._prev_t_s:
-            raw = (c - self._prev_counts) / (t_s - self._prev_t_s)
-            a = g.velocity_smoothing
-            self._speed_dps = a * raw + (1.0 - a) * self._speed_dps
-        self._prev_counts = c
-        self._prev_t_s = t_s
-        out: list[MotorCommand] = []
-        for err, speed in zip(self._target_deg - c, self._speed_dps, strict=True):
-            if abs(err) <= g.dead_zone_deg and abs(speed) < g.hold_speed_dps:
-                out.append(MotorCommand(0, True, g.regulated))
-                continue
-            u = g.kp_power_per_deg * err - g.kd_power_per_dps * speed
-            if not g.regulated:
-                u += math.copysign(g.friction_power, err)
-            u = max(-g.max_power, min(g.max_power, u))
-            out.append(MotorCommand(round(u), False, g.regulated))
-        return out
+        c = check_counts(counts)
+        t = float(t_s)
+        cmd = self._cmd
+        nk.servo_update(self._gains_arr, self._servo, c, t, self._prev_t_s, self._has_prev, cmd)
+        self._has_prev = True
+        self._prev_t_s = t
+        return [
+            MotorCommand(
+                int(cmd[j, nk.C_POWER]), bool(cmd[j, nk.C_BRAKE]), bool(cmd[j, nk.C_REGULATED])
+            )
+            for j in range(3)
+        ]
+
+
+def _warm_up_kernels() -> None:
+    """Compile (or load from numba's cache) the servo kernels on scratch arrays.
+
+    So that the servo thread's first cycle does not stall on compilation.
+    """
+    global _WARM
+    if _WARM:
+        return
+    servo = np.zeros((nk.S_SIZE, 3), dtype=np.float64)
+    nk.servo_set_target(np.zeros((nk.K_SIZE, 3)), np.zeros(3), servo)
+    cmd = np.zeros((3, nk.C_SIZE), dtype=np.int64)
+    nk.servo_update(np.zeros(nk.G_SIZE), servo, np.zeros(3), 0.0, 0.0, False, cmd)
+    _WARM = True
+
+
+_WARM = False
+
+
+def check_counts(counts: Any) -> FloatArray:
+    """A (3,) finite float64 copy of ``counts``, else :class:`CountsError`."""
+    try:
+        c = np.array(counts, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CountsError(f"counts: {counts!r} is not numeric") from None
+    if c.shape != (3,):
+        raise CountsError(f"counts: shape {c.shape}, expected (3,) (yaw, shoulder, elbow)")
+    if not np.all(np.isfinite(c)):
+        raise CountsError(f"counts: {c} has a non-finite value")
+    return c
 
 
 def check_target(q_rad: Any) -> FloatArray:

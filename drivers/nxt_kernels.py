@@ -1,17 +1,21 @@
-"""Compiled hot loops of the simulated NXT motors and the simulated arm's link.
+"""Compiled hot loops of the simulated NXT motors, the simulated arm's link and the servo law.
 
-Two kernels, both plain Python over small numpy arrays so that
-:func:`core.jit.compile_kernel` can compile them unchanged (and so that, run
-uncompiled via ``.py_func``, they are their own reference):
+Plain Python over small numpy arrays, so that :func:`core.jit.compile_kernel` can
+compile them unchanged (and so that, run uncompiled via ``.py_func``, they are
+their own reference):
 
+* :func:`servo_set_target` and :func:`servo_update` are the host-side joint
+  servo law, the only copy of it: :class:`drivers.nxt_arm.JointServo` (which the
+  real driver runs) calls them from Python, and :func:`advance_arm` calls them
+  from compiled code, so the real and the simulated arm compute the same floats;
 * :func:`advance_motors` moves the three motors of
   :class:`drivers.nxt_model.NxtMotorModel` over an interval in 1 ms physics
   sub-steps;
 * :func:`advance_arm` runs :class:`drivers.sim_arm.SimArm`'s simulated time up to
-  an instant: tacho samples, servo ticks (the :class:`drivers.nxt_arm.JointServo`
-  law) and delayed command application, with the motors advanced in between.
+  an instant: tacho samples, servo ticks (the servo law above) and delayed
+  command application, with the motors advanced in between.
 
-Both are written to give the very floats the per-object Python code gave before
+They are written to give the very floats the per-object Python code gave before
 them (same operations, same order; Python's ``min``/``max`` are spelled out as
 comparisons so that signed zeros and ties resolve the same way).
 
@@ -25,9 +29,17 @@ Array layouts (the ``M*`` / ``P_*`` / ``A*`` / ``J*`` constants index them):
   tacho references (whole motor degrees);
 * motor params ``mp`` (P_SIZE,): :class:`drivers.nxt_model.MotorParams` and the
   battery voltage (millivolts);
-* arm floats ``af`` / ints ``ai``: link timing, servo gains, event times, flags;
+* servo gains ``gains`` (G_SIZE,): :class:`drivers.nxt_arm.ServoGains` as floats
+  (``regulated`` as 0.0 / 1.0);
+* servo joint table ``joints`` (K_SIZE, 3): per joint gear ratio, direction, home
+  angle (radians) and the target clamp (radians);
+* servo state ``servo`` (S_SIZE, 3): per joint target and previous counts (motor
+  degrees relative to home) and filtered speed (motor degrees/second);
+* arm floats ``af`` / ints ``ai``: link timing, event times, flags; the gains are
+  ``af[A_GAINS:A_GAINS + G_SIZE]``;
 * joint floats ``jf`` (JF_SIZE, 3) / ints ``ji`` (JI_SIZE, 3): per joint (yaw,
-  shoulder, elbow) gearing, servo state and the latest measurement;
+  shoulder, elbow) gearing, servo state and the latest measurement; the servo
+  joint table is ``jf[:K_SIZE]`` and the servo state ``jf[J_SERVO:J_SERVO + S_SIZE]``;
 * the command queue: times ``qt`` (cap,) and commands ``qc`` (cap, 3, 3) holding
   power, brake and regulated per joint.
 """
@@ -70,27 +82,142 @@ P_NO_LOAD_RPM, P_NOMINAL_MV, P_TAU, P_TAU_BRAKE, P_TAU_COAST, P_DEAD_BAND, P_RAM
 P_BATTERY_MV = 7
 P_SIZE = 8
 
-# Arm floats.
+# Servo gains, in ServoGains' order.
+(G_KP, G_KD, G_FRICTION, G_DEAD_ZONE, G_HOLD_SPEED, G_MAX_POWER, G_SMOOTHING,
+ G_REGULATED) = range(8)  # fmt: skip
+G_SIZE = 8
+# Servo joint table (rows), per joint (columns).
+K_GEAR, K_DIRECTION, K_HOME, K_CLIP_LO, K_CLIP_HI = range(5)
+K_SIZE = 5
+# Servo state (rows), per joint (columns).
+S_TARGET_DEG, S_PREV_COUNTS, S_SPEED = range(3)
+S_SIZE = 3
+
+# Arm floats: timing and events, then the servo gains as one contiguous block.
 (A_T0, A_CYCLE_HZ, A_MEASURE_LAT, A_COMMAND_LAT, A_T_SAMPLE, A_T_TICK, A_T_SAMPLED,
- A_T_LATEST, A_PREV_T, A_KP, A_KD, A_FRICTION, A_DEAD_ZONE, A_HOLD_SPEED, A_MAX_POWER,
- A_SMOOTHING) = range(16)  # fmt: skip
-AF_SIZE = 16
+ A_T_LATEST, A_PREV_T) = range(9)  # fmt: skip
+A_GAINS = 9
+A_KP = A_GAINS + G_KP
+A_KD = A_GAINS + G_KD
+A_FRICTION = A_GAINS + G_FRICTION
+A_DEAD_ZONE = A_GAINS + G_DEAD_ZONE
+A_HOLD_SPEED = A_GAINS + G_HOLD_SPEED
+A_MAX_POWER = A_GAINS + G_MAX_POWER
+A_SMOOTHING = A_GAINS + G_SMOOTHING
+A_REGULATED = A_GAINS + G_REGULATED
+AF_SIZE = A_GAINS + G_SIZE
 # Arm ints.
-(A_TICK, A_SAMPLE_PENDING, A_BRAKED, A_HAS_TARGET, A_HAS_PREV, A_LATEST_SEQ, A_REGULATED,
- A_QUEUE_HEAD, A_QUEUE_LEN) = range(9)  # fmt: skip
-AI_SIZE = 9
-# Joint floats (rows), per joint (columns).
-(J_GEAR, J_DIRECTION, J_HOME, J_CLIP_LO, J_CLIP_HI, J_TARGET_Q, J_SERVO_TARGET_DEG,
- J_PREV_COUNTS, J_SPEED, J_LATEST_Q) = range(10)  # fmt: skip
-JF_SIZE = 10
+(A_TICK, A_SAMPLE_PENDING, A_BRAKED, A_HAS_TARGET, A_HAS_PREV, A_LATEST_SEQ, A_QUEUE_HEAD,
+ A_QUEUE_LEN) = range(8)  # fmt: skip
+AI_SIZE = 8
+# Joint floats (rows), per joint (columns): the servo joint table, the target, the
+# servo state, the latest measurement.
+J_GEAR = K_GEAR
+J_DIRECTION = K_DIRECTION
+J_HOME = K_HOME
+J_CLIP_LO = K_CLIP_LO
+J_CLIP_HI = K_CLIP_HI
+J_TARGET_Q = K_SIZE
+J_SERVO = K_SIZE + 1
+J_SERVO_TARGET_DEG = J_SERVO + S_TARGET_DEG
+J_PREV_COUNTS = J_SERVO + S_PREV_COUNTS
+J_SPEED = J_SERVO + S_SPEED
+J_LATEST_Q = J_SERVO + S_SIZE
+JF_SIZE = J_LATEST_Q + 1
 # Joint ints (rows), per joint (columns).
 J_PORT, J_REF, J_SAMPLE_COUNTS, J_LATEST_COUNTS = range(4)
 JI_SIZE = 4
-# Command queue fields.
+# Command fields (servo commands (3, C_SIZE) and the queue's (cap, 3, C_SIZE)).
 C_POWER, C_BRAKE, C_REGULATED = range(3)
+C_SIZE = 3
 
 ARM_OK = 0
 ARM_QUEUE_FULL = 1
+
+
+# ---------------------------------------------------------------- the servo law
+
+
+def servo_set_target(joints: FloatArray, q_rad: FloatArray, servo: FloatArray) -> None:
+    """Set the servo's target from joint angles, clamped inside the joint table's bounds.
+
+    Args:
+        joints: (K_SIZE, 3) servo joint table (gear ratio, direction, home angle in
+            radians, clamp bounds in radians), per joint.
+        q_rad: (3,) joint target, radians, finite (validated by the caller).
+        servo: (S_SIZE, 3) servo state; its target row is set, motor degrees
+            relative to home.
+    """
+    for j in range(3):
+        # np.clip's order: max with the low bound, then min with the high one.
+        q = q_rad[j]
+        lo = joints[K_CLIP_LO, j]
+        hi = joints[K_CLIP_HI, j]
+        q = q if q > lo else lo
+        q = q if q < hi else hi
+        # JointDrive.motor_deg: direction * gear * math.degrees(q - home).
+        servo[S_TARGET_DEG, j] = (
+            joints[K_DIRECTION, j] * joints[K_GEAR, j] * ((q - joints[K_HOME, j]) * _RAD_TO_DEG)
+        )
+
+
+servo_set_target = compile_kernel(servo_set_target)
+
+
+def servo_update(
+    gains: FloatArray,
+    servo: FloatArray,
+    counts: FloatArray,
+    t_s: float,
+    prev_t_s: float,
+    has_prev: bool,
+    cmd: IntArray,
+) -> None:
+    """One step of the position PD law on tacho counts.
+
+    The speed estimate is the exponentially smoothed count difference over the
+    time since the previous step (kept when time did not advance); within the
+    dead zone and slower than the hold speed the joint brakes, else the power is
+    ``kp * error - kd * speed`` (plus friction compensation, unregulated only),
+    clamped to the maximum power and rounded half to even.
+
+    Args:
+        gains: (G_SIZE,) servo gains (layout ``G_*``).
+        servo: (S_SIZE, 3) servo state, updated in place (speed, previous counts).
+        counts: (3,) measured tacho counts relative to home, motor degrees, finite.
+        t_s: when they were measured, seconds.
+        prev_t_s: when the previous counts were measured, seconds (ignored without them).
+        has_prev: whether ``servo`` holds previous counts.
+        cmd: (3, C_SIZE) out: per joint power (percent), brake (0/1), regulated (0/1).
+    """
+    a = gains[G_SMOOTHING]
+    if has_prev and t_s > prev_t_s:
+        span_s = t_s - prev_t_s
+        for j in range(3):
+            raw = (counts[j] - servo[S_PREV_COUNTS, j]) / span_s
+            servo[S_SPEED, j] = a * raw + (1.0 - a) * servo[S_SPEED, j]
+    for j in range(3):
+        servo[S_PREV_COUNTS, j] = counts[j]
+    regulated = 1 if gains[G_REGULATED] != 0.0 else 0
+    max_power = gains[G_MAX_POWER]
+    for j in range(3):
+        err = servo[S_TARGET_DEG, j] - counts[j]
+        speed = servo[S_SPEED, j]
+        cmd[j, C_REGULATED] = regulated
+        if abs(err) <= gains[G_DEAD_ZONE] and abs(speed) < gains[G_HOLD_SPEED]:
+            cmd[j, C_POWER] = 0
+            cmd[j, C_BRAKE] = 1
+            continue
+        u = gains[G_KP] * err - gains[G_KD] * speed
+        if regulated == 0:
+            u += math.copysign(gains[G_FRICTION], err)
+        u = u if u < max_power else max_power
+        u = u if u > -max_power else -max_power
+        cmd[j, C_POWER] = round(u)
+        cmd[j, C_BRAKE] = 0
+
+
+servo_update = compile_kernel(servo_update)
 
 
 def advance_motors(mf: FloatArray, mi: IntArray, mp: FloatArray, dt_s: float) -> int:
@@ -251,6 +378,7 @@ def advance_arm(
         (the model's new simulated time in seconds, ARM_OK or ARM_QUEUE_FULL).
     """
     cap = qt.shape[0]
+    counts = np.empty(3, dtype=np.float64)  # a tick's counts, as the servo law takes them
     while True:
         # The next event: the tick is always scheduled; ties go to the smaller kind.
         t_ev = af[A_T_TICK]
@@ -286,55 +414,33 @@ def advance_arm(
                     jf[J_HOME, j]
                     + (jf[J_DIRECTION, j] * float(count) / jf[J_GEAR, j]) * _DEG_TO_RAD
                 )
-            braked = ai[A_BRAKED] != 0
-            # JointServo.hold / set_target.
-            if braked:
-                for j in range(3):
-                    jf[J_SERVO_TARGET_DEG, j] = float(ji[J_SAMPLE_COUNTS, j])
-            elif ai[A_HAS_TARGET] != 0:
-                for j in range(3):
-                    # np.clip's order: max with the low bound, then min with the high one.
-                    q = jf[J_TARGET_Q, j]
-                    lo = jf[J_CLIP_LO, j]
-                    hi = jf[J_CLIP_HI, j]
-                    q = q if q > lo else lo
-                    q = q if q < hi else hi
-                    jf[J_SERVO_TARGET_DEG, j] = (
-                        jf[J_DIRECTION, j] * jf[J_GEAR, j] * ((q - jf[J_HOME, j]) * _RAD_TO_DEG)
-                    )
-            # JointServo.update.
-            a = af[A_SMOOTHING]
-            if ai[A_HAS_PREV] != 0 and t_meas > af[A_PREV_T]:
-                span = t_meas - af[A_PREV_T]
-                for j in range(3):
-                    raw = (float(ji[J_SAMPLE_COUNTS, j]) - jf[J_PREV_COUNTS, j]) / span
-                    jf[J_SPEED, j] = a * raw + (1.0 - a) * jf[J_SPEED, j]
-            for j in range(3):
-                jf[J_PREV_COUNTS, j] = float(ji[J_SAMPLE_COUNTS, j])
-            af[A_PREV_T] = t_meas
-            ai[A_HAS_PREV] = 1
             if ai[A_QUEUE_LEN] >= cap:
                 return t_model_s, ARM_QUEUE_FULL
+            braked = ai[A_BRAKED] != 0
+            for j in range(3):
+                counts[j] = float(ji[J_SAMPLE_COUNTS, j])
+            servo = jf[J_SERVO : J_SERVO + S_SIZE]
+            # What the real driver does per tick: JointServo.hold / set_target, then update.
+            if braked:
+                for j in range(3):
+                    servo[S_TARGET_DEG, j] = counts[j]
+            elif ai[A_HAS_TARGET] != 0:
+                servo_set_target(jf[:K_SIZE], jf[J_TARGET_Q], servo)
             slot = (head + ai[A_QUEUE_LEN]) % cap
             qt[slot] = t_ev + af[A_COMMAND_LAT]
-            regulated = ai[A_REGULATED]
-            max_power = af[A_MAX_POWER]
-            for j in range(3):
-                err = jf[J_SERVO_TARGET_DEG, j] - jf[J_PREV_COUNTS, j]
-                speed = jf[J_SPEED, j]
-                if braked or (abs(err) <= af[A_DEAD_ZONE] and abs(speed) < af[A_HOLD_SPEED]):
-                    qc[slot, j, C_POWER] = 0
-                    qc[slot, j, C_BRAKE] = 1
-                    qc[slot, j, C_REGULATED] = 1 if braked else regulated
-                    continue
-                u = af[A_KP] * err - af[A_KD] * speed
-                if regulated == 0:
-                    u += math.copysign(af[A_FRICTION], err)
-                u = u if u < max_power else max_power
-                u = u if u > -max_power else -max_power
-                qc[slot, j, C_POWER] = round(u)
-                qc[slot, j, C_BRAKE] = 0
-                qc[slot, j, C_REGULATED] = regulated
+            cmd = qc[slot]
+            servo_update(
+                af[A_GAINS : A_GAINS + G_SIZE], servo, counts, t_meas, af[A_PREV_T],
+                ai[A_HAS_PREV] != 0, cmd,
+            )  # fmt: skip
+            af[A_PREV_T] = t_meas
+            ai[A_HAS_PREV] = 1
+            if braked:
+                # NxtArm sends brake commands whatever the law said.
+                for j in range(3):
+                    cmd[j, C_POWER] = 0
+                    cmd[j, C_BRAKE] = 1
+                    cmd[j, C_REGULATED] = 1
             ai[A_QUEUE_LEN] += 1
             # Schedule the next tick and its sample.
             t_tick = af[A_T0] + ai[A_TICK] / af[A_CYCLE_HZ]

@@ -1,9 +1,10 @@
 """The simulated NXT arm: :class:`drivers.base.ArmDevice` on simulated time.
 
 The motors are :class:`drivers.nxt_model.NxtMotorModel`; the host side is the
-law of :class:`drivers.nxt_arm.JointServo`, the one the real driver runs, ticking
-at the link's rate (compiled, with the events and the motor physics, into
-:func:`drivers.nxt_kernels.advance_arm`; the tests hold it to JointServo's floats).
+servo law the real driver runs through :class:`drivers.nxt_arm.JointServo`
+(:func:`drivers.nxt_kernels.servo_set_target` / :func:`~drivers.nxt_kernels.servo_update`,
+the one copy of it), ticking at the link's rate inside the compiled event loop
+:func:`drivers.nxt_kernels.advance_arm`, with the events and the motor physics.
 The link is modelled by two delays (a
 :class:`~drivers.nxt_arm.LinkProfile`):
 
@@ -32,6 +33,7 @@ from drivers.nxt_arm import (
     ServoGains,
     check_target,
     link_profile,
+    servo_joint_table,
 )
 from drivers.nxt_model import MotorMap, NxtMotorModel
 from drivers.nxt_protocol import (
@@ -59,9 +61,9 @@ class SimArm:
 
     The events (tacho samples, servo ticks, delayed commands) and the motors
     between them run in one compiled call per :meth:`read` / :meth:`set_target`
-    (:func:`drivers.nxt_kernels.advance_arm`); its servo law is
-    :class:`drivers.nxt_arm.JointServo`'s, float for float (tests/test_sim_arm.py
-    checks them against each other).
+    (:func:`drivers.nxt_kernels.advance_arm`); its servo law is the compiled
+    function :class:`drivers.nxt_arm.JointServo` calls, so the two agree float for
+    float (tests/test_sim_arm.py also holds both to the law's earlier Python form).
 
     Args:
         motor_map: joints ↔ ports, gears, limits and home pose.
@@ -100,24 +102,12 @@ class SimArm:
         af[nk.A_MEASURE_LAT] = link.measure_latency_s
         af[nk.A_COMMAND_LAT] = link.command_latency_s
         af[nk.A_T_SAMPLE] = af[nk.A_T_TICK] = math.inf  # nothing scheduled before the origin
-        af[nk.A_KP] = g.kp_power_per_deg
-        af[nk.A_KD] = g.kd_power_per_dps
-        af[nk.A_FRICTION] = g.friction_power
-        af[nk.A_DEAD_ZONE] = g.dead_zone_deg
-        af[nk.A_HOLD_SPEED] = g.hold_speed_dps
-        af[nk.A_MAX_POWER] = g.max_power
-        af[nk.A_SMOOTHING] = g.velocity_smoothing
+        af[nk.A_GAINS : nk.A_GAINS + nk.G_SIZE] = g.as_array()
         ai = np.zeros(nk.AI_SIZE, dtype=np.int64)
         ai[nk.A_BRAKED] = 1
-        ai[nk.A_REGULATED] = int(g.regulated)
         jf = np.zeros((nk.JF_SIZE, 3), dtype=np.float64)
-        jf[nk.J_GEAR] = [j.gear_ratio for j in mm.joints]
-        jf[nk.J_DIRECTION] = [j.direction for j in mm.joints]
-        jf[nk.J_HOME] = mm.home_q_rad
-        # JointServo.set_target's clamp: one motor degree inside the stops.
-        margin = np.array([math.radians(1.0 / j.gear_ratio) for j in mm.joints])
-        jf[nk.J_CLIP_LO] = mm.lower_rad + margin
-        jf[nk.J_CLIP_HI] = mm.upper_rad - margin
+        # JointServo's joint table (gearing, home, the clamp one motor degree inside the stops).
+        jf[: nk.K_SIZE] = servo_joint_table(mm)
         jf[nk.J_LATEST_Q] = mm.motor_deg_to_joint([0, 0, 0])
         ji = np.zeros((nk.JI_SIZE, 3), dtype=np.int64)
         ji[nk.J_PORT] = [j.port_index for j in mm.joints]
@@ -125,7 +115,7 @@ class SimArm:
         cap = int(link.command_latency_s * link.cycle_hz) + 3
         self._af, self._ai, self._jf, self._ji = af, ai, jf, ji
         self._qt = np.zeros(cap, dtype=np.float64)
-        self._qc = np.zeros((cap, 3, 3), dtype=np.int64)
+        self._qc = np.zeros((cap, 3, nk.C_SIZE), dtype=np.int64)
 
     # ------------------------------------------------------------ ArmDevice
 

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import heapq
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from drivers import nxt_kernels as nk
 from drivers.base import ArmDevice
 from drivers.nxt_arm import (
     BLUETOOTH,
     USB,
+    CountsError,
     JointServo,
     LinkProfile,
     MotorCommand,
@@ -147,13 +151,173 @@ def test_servo_law_signs_and_dead_zone() -> None:
     assert big[0].power == 100 and big[1].power == -100  # clamped
 
 
+class _PythonServo:
+    """JointServo's law as it was written before it was compiled: the oracle for both users.
+
+    JointServo and SimArm now run the one compiled copy in drivers.nxt_kernels, so
+    comparing them with each other could not catch a change to that copy; this
+    is the arithmetic it replaced (bit-identical to it when it was replaced).
+    """
+
+    def __init__(self, motor_map: MotorMap, gains: ServoGains | None = None) -> None:
+        self.motor_map = motor_map
+        self.gains = gains or ServoGains()
+        self.target_deg = np.zeros(3)
+        self.prev_counts: np.ndarray | None = None
+        self.prev_t_s = 0.0
+        self.speed_dps = np.zeros(3)
+
+    def set_target(self, q_rad: np.ndarray) -> None:
+        margin = np.array([math.radians(1.0 / j.gear_ratio) for j in self.motor_map.joints])
+        q = np.clip(q_rad, self.motor_map.lower_rad + margin, self.motor_map.upper_rad - margin)
+        self.target_deg = self.motor_map.joint_to_motor_deg(q)
+
+    def hold(self, counts: Sequence[float]) -> None:
+        self.target_deg = np.asarray(counts, dtype=np.float64).copy()
+
+    def update(self, counts: Sequence[float], t_s: float) -> list[MotorCommand]:
+        g = self.gains
+        c = np.asarray(counts, dtype=np.float64)
+        if self.prev_counts is not None and t_s > self.prev_t_s:
+            raw = (c - self.prev_counts) / (t_s - self.prev_t_s)
+            a = g.velocity_smoothing
+            self.speed_dps = a * raw + (1.0 - a) * self.speed_dps
+        self.prev_counts = c
+        self.prev_t_s = t_s
+        out: list[MotorCommand] = []
+        for err, speed in zip(self.target_deg - c, self.speed_dps, strict=True):
+            if abs(err) <= g.dead_zone_deg and abs(speed) < g.hold_speed_dps:
+                out.append(MotorCommand(0, True, g.regulated))
+                continue
+            u = g.kp_power_per_deg * err - g.kd_power_per_dps * speed
+            if not g.regulated:
+                u += math.copysign(g.friction_power, err)
+            u = max(-g.max_power, min(g.max_power, u))
+            out.append(MotorCommand(round(u), False, g.regulated))
+        return out
+
+
+_GAINS = [
+    ServoGains(),
+    ServoGains.for_link("bluetooth"),
+    ServoGains(kp_power_per_deg=0.4, friction_power=8.0, regulated=False),
+    # No dead zone, integer errors: every odd error is a rounding tie (half to even).
+    ServoGains(kp_power_per_deg=0.5, kd_power_per_dps=0.0, dead_zone_deg=0.0, hold_speed_dps=0.0),
+    ServoGains(
+        kp_power_per_deg=0.25,
+        dead_zone_deg=2.0,
+        max_power=60,
+        friction_power=3.0,
+        regulated=False,
+        velocity_smoothing=1.0,
+    ),
+]
+
+_STEP = st.tuples(
+    st.sampled_from(["update", "update", "update", "set_target", "hold"]),
+    st.lists(st.integers(-400, 400), min_size=3, max_size=3),
+    st.sampled_from([0.0, 1e-6, 0.013, 0.02, 0.0833, -0.01]),
+    st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+    st.booleans(),
+)
+
+
+@given(gains_index=st.integers(0, len(_GAINS) - 1), steps=st.lists(_STEP, max_size=40))
+def test_joint_servo_is_its_python_form_bit_for_bit(
+    gains_index: int, steps: list[tuple[str, list[int], float, list[float], bool]]
+) -> None:
+    mm = MotorMap.default()
+    g = _GAINS[gains_index]
+    servo, ref = JointServo(mm, g), _PythonServo(mm, g)
+    t = 0.0
+    for op, counts_i, dt, q, fractional in steps:
+        # Counts near the target, so the dead zone, ties and the unclamped range all occur.
+        counts = [
+            ref.target_deg[j].round() + counts_i[j] / (7.0 if fractional else 8.0) for j in range(3)
+        ]
+        if op == "set_target":
+            servo.set_target(np.array(q))
+            ref.set_target(np.array(q))
+        elif op == "hold":
+            servo.hold(counts)
+            ref.hold(counts)
+        else:
+            t += dt
+            got, want = servo.update(counts, t), ref.update(counts, t)
+            assert got == want
+            for c in got:
+                assert type(c.power) is int and type(c.brake) is bool
+        assert servo.target_deg.tobytes() == ref.target_deg.tobytes()
+        assert servo.speed_dps.tobytes() == ref.speed_dps.tobytes()
+
+
+def test_compiled_servo_is_its_python_form_exactly() -> None:
+    rng = np.random.default_rng(3)
+    joints = np.array(
+        [[16.0, 2.0, 2.0], [1.0, -1.0, 1.0], [0.0, 0.5, -0.5], [-2.0, -0.5, -2.0], [2, 1.5, 0.5]]
+    )
+    gains = ServoGains(friction_power=5.0, hold_speed_dps=5000.0, regulated=False).as_array()
+    fast_s, slow_s = np.zeros((nk.S_SIZE, 3)), np.zeros((nk.S_SIZE, 3))
+    fast_c, slow_c = np.zeros((3, nk.C_SIZE), np.int64), np.zeros((3, nk.C_SIZE), np.int64)
+    py_update = nk.servo_update.py_func  # type: ignore[attr-defined]
+    py_target = nk.servo_set_target.py_func  # type: ignore[attr-defined]
+    braked = 0
+    for k in range(300):
+        q = rng.uniform(-3.0, 3.0, 3)
+        nk.servo_set_target(joints, q, fast_s)
+        py_target(joints, q, slow_s)
+        counts = np.round(fast_s[nk.S_TARGET_DEG]) + rng.integers(-200, 201, 3) / 4.0
+        nk.servo_update(gains, fast_s, counts, k * 0.02, (k - 1) * 0.02, k > 0, fast_c)
+        py_update(gains, slow_s, counts, k * 0.02, (k - 1) * 0.02, k > 0, slow_c)
+        assert fast_s.tobytes() == slow_s.tobytes() and np.array_equal(fast_c, slow_c)
+        braked += int(fast_c[:, nk.C_BRAKE].sum())
+    assert braked > 0  # the dead zone was reached too
+
+
+def test_servo_rounds_half_to_even_and_compensates_friction() -> None:
+    mm = MotorMap.default()
+    tie = JointServo(mm, _GAINS[3])
+    tie.hold([0.0, 0.0, 0.0])
+    # Errors 1, 3, -5 degrees at 0.5 %/degree: 0.5 -> 0, 1.5 -> 2, -2.5 -> -2.
+    assert [c.power for c in tie.update([-1.0, -3.0, 5.0], 0.0)] == [0, 2, -2]
+    fr = JointServo(mm, _GAINS[4])
+    fr.hold([0.0, 0.0, 0.0])
+    cmds = fr.update([-10.0, 10.0, 2.0], 0.0)
+    # 0.25 * 10 + 3 = 5.5 -> 6 (half to even); on the 2-degree dead zone's edge: brake.
+    assert [c.power for c in cmds] == [6, -6, 0] and cmds[2].brake
+    assert not any(c.regulated for c in cmds)
+    assert fr.update([-1000.0, 0.0, 0.0], 1.0)[0].power == 60  # clamped to max_power
+
+
+def test_bad_counts_are_refused_and_change_nothing() -> None:
+    servo = JointServo(MotorMap.default())
+    servo.hold([10.0, 0.0, 0.0])
+    servo.update([0.0, 0.0, 0.0], 0.0)
+    servo.update([5.0, 0.0, 0.0], 0.1)
+    before = (servo.target_deg, servo.speed_dps)
+    for bad in ([0.0, 0.0], [0.0, math.nan, 0.0], [math.inf, 0.0, 0.0], "abc", [[1.0, 2.0, 3.0]]):
+        with pytest.raises(CountsError, match="counts"):
+            servo.update(bad, 0.2)  # type: ignore[arg-type]
+        with pytest.raises(CountsError, match="counts"):
+            servo.hold(bad)  # type: ignore[arg-type]
+    assert np.array_equal(servo.target_deg, before[0])
+    assert np.array_equal(servo.speed_dps, before[1])
+    # And the next good step still uses the last good time and counts.
+    ref = _PythonServo(MotorMap.default())
+    ref.hold([10.0, 0.0, 0.0])
+    ref.update([0.0, 0.0, 0.0], 0.0)
+    ref.update([5.0, 0.0, 0.0], 0.1)
+    assert servo.update([6.0, 1.0, 0.0], 0.3) == ref.update([6.0, 1.0, 0.0], 0.3)
+    assert servo.speed_dps.tobytes() == ref.speed_dps.tobytes()
+
+
 class _ReferenceArm:
-    """The event loop as it was written before the kernel: a heap of events and JointServo."""
+    """The event loop as it was written before the kernel: a heap of events and the old servo."""
 
     def __init__(self, mm: MotorMap, link: LinkProfile, gains: ServoGains) -> None:
         self.mm, self.link = mm, link
         self.model = NxtMotorModel(mm)
-        self.servo = JointServo(mm, gains)
+        self.servo = _PythonServo(mm, gains)
         self.events: list[tuple[float, int, int, object]] = []
         self.seq, self.tick = 0, 0
         self.t0: float | None = None
@@ -264,7 +428,7 @@ def _drive_both(arm: SimArm, other: SimArm | _ReferenceArm, seconds: float) -> i
         ),
     ],
 )
-def test_kernel_event_loop_is_the_heap_and_joint_servo_float_for_float(
+def test_kernel_event_loop_is_the_heap_and_the_python_servo_float_for_float(
     link: LinkProfile, gains: ServoGains | None
 ) -> None:
     g = gains or ServoGains.for_link(link)
@@ -286,4 +450,8 @@ def test_compiled_arm_kernel_is_its_python_form_exactly(monkeypatch: pytest.Monk
         return kernel(*args)
 
     monkeypatch.setattr(nk, "advance_arm", switch)
+    # The Python form calls the servo law through the module too: make that Python as well
+    # (the compiled kernel was compiled, with the compiled law, when ``fast`` was built).
+    monkeypatch.setattr(nk, "servo_update", nk.servo_update.py_func)  # type: ignore[attr-defined]
+    monkeypatch.setattr(nk, "servo_set_target", nk.servo_set_target.py_func)  # type: ignore[attr-defined]
     assert _drive_both(fast, slow, 1.0) == 50
