@@ -803,7 +803,17 @@ def _step_py(
     sigma_obstacle_m: FloatArray,
     spread_mode: int,
     sigma_static: float,
-    fz: tuple[Any, ...],
+    fz0: FloatArray,
+    fz1: FloatArray,
+    fz2: FloatArray,
+    fz3: FloatArray,
+    fz4: FloatArray,
+    fz5: FloatArray,
+    fz6: IntArray,
+    fz7: FloatArray,
+    fz8: FloatArray,
+    fz9: FloatArray,
+    fz10: float,
 ) -> tuple[int, int, int, FloatArray, IntArray]:
     """One step in phases, writing the record ``rec`` (layout ``_O_*``).
 
@@ -865,8 +875,7 @@ def _step_py(
             v_flat = np.abs(vel).reshape(-1)
             spread = np.empty(n)
             _fuzzy_kernel(
-                d_flat, v_flat, fz[0], fz[1], fz[2], fz[3], fz[4], fz[5], fz[6], fz[7],
-                fz[8], fz[9], fz[10], spread,
+                d_flat, v_flat, fz0, fz1, fz2, fz3, fz4, fz5, fz6, fz7, fz8, fz9, fz10, spread,
             )  # fmt: skip
             _put3(rec, _O_SPREAD, spread)
     vel = rec[_O_VEL : _O_VEL + 9].reshape((3, 3))
@@ -1114,7 +1123,9 @@ class Controller:
         constants = (
             self.reach_m(source), self._cfg, self.arm.packed, self.tau_obstacle_m,
             self.sigma_obstacle_m, int(mode), float(sigma),
-            _dummy_fuzzy_args() if fz is None else fz,
+            # The fuzzy tables as separate arguments: numba unboxes a tuple of arrays
+            # several times slower than the same arrays passed one by one.
+            *(_dummy_fuzzy_args() if fz is None else fz),
         )  # fmt: skip
         self._last_source, self._last_constants = source, constants
         return constants
