@@ -45,7 +45,7 @@ from app.assemble import (
 from app.runner import HeadlessRunner
 from core.kinematics import forward
 from core.step import StepResult
-from drivers.base import ArmReading, HapticReading
+from drivers.base import ArmReading
 from drivers.sim_falcon import ScriptedHand
 
 SECTIONS_DEFAULT: tuple[tuple[str, str, str], ...] = (
@@ -256,20 +256,17 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
     forces: list[float] = []
     lateral: list[float] = []
     spreads: list[float] = []
-    last: dict[str, Any] = {"result": None, "s": -math.inf}
+    last: dict[str, Any] = {"s": -math.inf}
     collisions = 0
     min_d = math.inf
     gripper = len(asm.arm.components) - 1
-
-    def on_tick(_t: float, _r: HapticReading, result: StepResult) -> None:
-        last["result"] = result
 
     def on_arm(t: float, reading: ArmReading) -> None:
         nonlocal collisions, min_d
         if not reading.fresh:
             return
         pose = forward(asm.arm, reading.q_rad)
-        res = last["result"]
+        res = runner.last_result  # the latest step's (the hook runs before this tick's)
         bound = _lower_bound(res, pose.segments_in_base, step_reach, margin)
         if bound < CHECK_REACH_M:
             prox = world.query(pose.segments_in_base, pose.radii_m, CHECK_REACH_M)
@@ -295,7 +292,7 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
     def stop(_t: float) -> bool:
         return bool(last["s"] > s_last + 1e-3) or collisions > 0
 
-    summary = runner.run(time_limit_s, on_tick=on_tick, on_arm=on_arm, stop=stop)
+    summary = runner.run(time_limit_s, on_arm=on_arm, stop=stop)
     t_arr = np.array(ts)
     tip_arr = np.array(tips).reshape(-1, 3)
     s_arr, dist_arr = line.project(tip_arr) if len(tips) else (np.zeros(0), np.zeros(0))

@@ -24,7 +24,8 @@ import numpy as np
 
 from core.kinematics import forward
 from core.step import Controller, ControlState, SpreadSource, StepResult
-from drivers.base import ArmDevice, ArmReading, HapticDevice, HapticReading
+from drivers.base import ArmDevice, ArmReading, HapticDevice, HapticReading, LinkState
+from drivers.sim_falcon import SimFalcon
 
 FloatArray = np.ndarray
 
@@ -125,6 +126,8 @@ class HeadlessRunner:
         """
         wall0 = time.perf_counter()
         end_tick = self.tick + round(duration_s / self.dt_s)
+        if on_tick is None and self._lean_ok():
+            return self._run_lean(end_tick, on_arm, stop, wall0)
         ctrl, haptic, arm = self.controller, self.haptic, self.arm
         dt, every = self.dt_s, self.arm_every
         mapping = ctrl.mapping
@@ -167,6 +170,88 @@ class HeadlessRunner:
                 break
         self.state = state
         self.force_n = force
+        return RunSummary(
+            ticks=self.tick,
+            arm_ticks=arm_ticks,
+            sim_time_s=self.tick * dt,
+            wall_time_s=time.perf_counter() - wall0,
+            stopped_early=stopped,
+        )
+
+    def _lean_ok(self) -> bool:
+        """True when :meth:`_run_lean` may replace the generic loop (same results)."""
+        return (
+            isinstance(self.haptic, SimFalcon)
+            and self.haptic.info.state is LinkState.CONNECTED
+            and bool(self.controller._k)
+        )
+
+    def _run_lean(
+        self, end_tick: int, on_arm: ArmHook | None, stop: StopTest | None, wall0: float
+    ) -> RunSummary:
+        """:meth:`run`'s loop without its per-tick records, for a simulated Falcon.
+
+        The same calls in the same order as the generic loop (so the same floats): the
+        Falcon's exchange on validated floats, the controller's compiled step on its
+        packed record, the arm every ``arm_every`` ticks. The records the hooks see
+        (:attr:`last_result`, the state) are built at arm ticks and at the end only.
+        """
+        ctrl, falcon, arm = self.controller, self.haptic, self.arm
+        assert isinstance(falcon, SimFalcon)
+        dt, every, source = self.dt_s, self.arm_every, self.source
+        mapping, show_tip = ctrl.mapping, self.show_tip
+        exchange, step_record = falcon.exchange_floats, ctrl.step_record
+        state = self.state
+        cache, centres, velocity = state.cache, state.centres_in_base, state.velocity_mps
+        hint_q = state.q_base_rad
+        f = tuple(float(x) for x in np.asarray(self.force_n, dtype=np.float64).reshape(3))
+        result = self.last_result
+        rec: FloatArray | None = None
+        code = 0
+        pf = pi = None
+        queried = False
+        arm_ticks = 0
+        stopped = False
+        tick = self.tick
+        while tick < end_tick:
+            t = tick * dt
+            # Ticks only move forward, so the exchange's time checks hold by construction.
+            position = exchange(f, t)  # type: ignore[arg-type]
+            arm_tick = tick % every == 0
+            q_hint = hint_q
+            if arm_tick:
+                if rec is not None:
+                    result = StepResult(rec, code, pf, pi, ctrl.arm, queried)  # type: ignore[arg-type]
+                    self.last_result = result
+                self.tick = tick
+                arm_reading = arm.read(t)
+                arm_ticks += 1
+                if arm_reading.fresh:
+                    q_hint = np.asarray(arm_reading.q_rad, dtype=np.float64)
+                    if show_tip is not None:
+                        tip = forward(ctrl.arm, q_hint).tip_in_base
+                        show_tip(mapping.to_device(tip), t)
+                if on_arm is not None:
+                    on_arm(t, arm_reading)
+            px, py, pz = position.tolist()
+            rec, code, pf, pi, cache, queried = step_record(
+                px, py, pz, float(q_hint[0]), centres, velocity, dt, cache, source
+            )
+            centres = rec[43:52].reshape(3, 3)
+            velocity = rec[52:61].reshape(3, 3)
+            hint_q = rec[3:6]
+            f = tuple(rec[91:94].tolist())
+            if arm_tick:
+                arm.set_target(hint_q, t)
+            tick += 1
+            if stop is not None and tick % every == 0 and stop(t):
+                stopped = True
+                break
+        self.tick = tick
+        if rec is not None:
+            self.last_result = StepResult(rec, code, pf, pi, ctrl.arm, queried)  # type: ignore[arg-type]
+            self.state = ControlState(hint_q, centres, velocity, cache)
+            self.force_n = self.last_result.device_force_n
         return RunSummary(
             ticks=self.tick,
             arm_ticks=arm_ticks,

@@ -394,7 +394,8 @@ class StepResult:
         geom: ArmGeometry,
         queried: bool,
     ) -> None:
-        record.flags.writeable = False
+        if record.flags.writeable:
+            record.flags.writeable = False
         self._f = record
         self._ik_code = ik_code
         self._pf = pairs_f
@@ -1149,38 +1150,10 @@ class Controller:
             raise ValueError(
                 f"p_in_device, q_hint_rad: must be finite, got {[px, py, pz]} and yaw {hint}"
             )
-        constants = self._constants(source)
-        cache = state.cache
-        prev = state.centres_in_base
-        rec = np.empty(_O_SIZE)
-        if cache is None:
-            seg_old, cpf, cpi = self._no_seg, self._no_pf, self._no_pi
-        else:
-            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
-        moving = (
-            self._no_c3 if prev is None else prev, state.velocity_mps, prev is not None,
-            float(dt_s), rec,
+        rec, code, pf, pi, cache, queried = self.step_record(
+            px, py, pz, hint, state.centres_in_base, state.velocity_mps, float(dt_s),
+            state.cache, source,
         )  # fmt: skip
-        status, code, mask, pf, pi = _step(
-            0, px, py, pz, True, hint, seg_old, cpf, cpi, cache is not None, *moving, *constants
-        )
-        queried = status == 1
-        if queried:
-            seg = rec[_O_SEG : _O_SEG + 18].reshape(3, 2, 3)
-            cache = self.requery(cache, seg, mask, constants[0])
-            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
-            status, _, _, pf, pi = _step(
-                1, px, py, pz, True, hint, seg_old, cpf, cpi, True, *moving, *constants
-            )
-        if status == 2:
-            spread = source.spreads(
-                rec[_O_DIST : _O_DIST + 9].reshape(3, 3),
-                np.abs(rec[_O_VEL : _O_VEL + 9].reshape(3, 3)),
-            )
-            rec[_O_SPREAD : _O_SPREAD + 9] = np.asarray(spread, dtype=np.float64).reshape(-1)
-            _step(2, px, py, pz, True, hint, seg_old, cpf, cpi, True, *moving, *constants)
-        pf.flags.writeable = False
-        pi.flags.writeable = False
         result = StepResult(rec, code, pf, pi, self.arm, queried)
         next_state = ControlState(
             q_base_rad=rec[_O_IK : _O_IK + 3],
@@ -1189,6 +1162,74 @@ class Controller:
             cache=cache,
         )
         return result, next_state
+
+    def step_record(
+        self,
+        px: float,
+        py: float,
+        pz: float,
+        hint_yaw_rad: float,
+        centres_in_base: FloatArray | None,
+        velocity_mps: FloatArray,
+        dt_s: float,
+        cache: ProximityCache | None,
+        source: SpreadSource,
+    ) -> tuple[FloatArray, int, FloatArray, IntArray, ProximityCache, bool]:
+        """:meth:`step` without its records, for loops that keep the state themselves.
+
+        Needs the compiled kernels (``self._k``); the inputs are not validated (finite
+        floats). Everything returned is read-only.
+
+        Args:
+            px, py, pz: device grip position, device frame, metres.
+            hint_yaw_rad: yaw the inverse kinematics picks the branch nearest to.
+            centres_in_base: (C, 3) the last record's centres, or None before the first.
+            velocity_mps: (C, 3) the last record's velocities (zeros before the first).
+            dt_s: time since the previous step, seconds.
+            cache: the last proximity cache, or None.
+            source: the spread source.
+
+        Returns:
+            (the packed record (layout ``_O_*``; :class:`StepResult` views it), the IK
+            reason code, pairs (P, 13), pairs (P, 2), the cache for the next step, True
+            when a component was queried).
+        """
+        constants = self._constants(source)
+        rec = np.empty(_O_SIZE)
+        if cache is None:
+            seg_old, cpf, cpi = self._no_seg, self._no_pf, self._no_pi
+        else:
+            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
+        prev = centres_in_base
+        moving = (
+            self._no_c3 if prev is None else prev, velocity_mps, prev is not None, dt_s, rec,
+        )  # fmt: skip
+        status, code, mask, pf, pi = _step(
+            0, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, cache is not None, *moving,
+            *constants,
+        )  # fmt: skip
+        queried = status == 1
+        if queried:
+            seg = rec[_O_SEG : _O_SEG + 18].reshape(3, 2, 3)
+            cache = self.requery(cache, seg, mask, constants[0])
+            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
+            status, _, _, pf, pi = _step(
+                1, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, True, *moving, *constants
+            )
+        if status == 2:
+            spread = source.spreads(
+                rec[_O_DIST : _O_DIST + 9].reshape(3, 3),
+                np.abs(rec[_O_VEL : _O_VEL + 9].reshape(3, 3)),
+            )
+            rec[_O_SPREAD : _O_SPREAD + 9] = np.asarray(spread, dtype=np.float64).reshape(-1)
+            _step(2, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, True, *moving, *constants)
+        # Read-only: the record is handed out (and fed back in: numba compiles read-only
+        # and writable arrays separately, and the warm-up compiled read-only).
+        rec.flags.writeable = False
+        pf.flags.writeable = False
+        pi.flags.writeable = False
+        assert cache is not None
+        return rec, int(code), pf, pi, cache, queried
 
     def _step_reference(
         self,

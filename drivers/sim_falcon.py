@@ -307,7 +307,18 @@ class SimFalcon:
         last = self._last_now_s
         if last is not None and now < last:
             raise SimFalconError(f"now_s: went backwards ({now_s!r} < previous {last!r})")
+        return HapticReading(self.exchange_floats(f, now), self.buttons, True, now_s)
 
+    def exchange_floats(self, f: tuple[float, float, float], now: float) -> FloatArray:
+        """:meth:`exchange` on validated input, returning only the grip position.
+
+        For loops that check their own inputs (the headless runner): ``f`` is three
+        floats, ``now`` finite and not before the previous exchange, the device open.
+
+        Returns:
+            (3,) grip position, device frame, metres (a new array).
+        """
+        last = self._last_now_s
         position: FloatArray | None = None
         t0 = self._t0_s
         if t0 is None:
@@ -342,7 +353,7 @@ class SimFalcon:
         self._force_n = f if norm <= self.max_force_n else self._condition_force(f)
         if position is None:
             position = self.position_in_device
-        return HapticReading(position, self.buttons, True, now_s)
+        return position
 
     # --- simulation -----------------------------------------------------------
 

@@ -36,3 +36,48 @@ def test_headless_runner_is_multi_rate_and_arm_follows_the_device() -> None:
     np.testing.assert_allclose(np.diff(arm_times), 0.02, atol=1e-9)
     target_q = inverse(asm.arm, asm.mapping.to_base(goal)).q_rad
     np.testing.assert_allclose(arm_dev.true_q_rad, target_q, atol=0.02)
+
+
+def _trace(lean: bool, method: str) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Arm readings, last device force and last record of 1.5 s of the corridor task."""
+    from app.assemble import operator_for
+
+    asm = assemble(Settings())
+    falcon, arm = sim_devices(asm)
+    falcon.attach_operator(operator_for(asm, 3))
+    runner = HeadlessRunner(
+        asm.controller.with_config(asm.settings.step),  # own cache and world history
+        asm.source(method),
+        falcon,
+        arm,
+        show_tip=falcon.observe_tip,
+    )
+    runner.controller.world = type(asm.controller.world)(asm.scene)
+    readings: list[np.ndarray] = []
+    forces: list[np.ndarray] = []
+
+    def on_arm(_t: float, reading: object) -> None:
+        readings.append(np.array(reading.q_rad))  # type: ignore[attr-defined]
+        if runner.last_result is not None:
+            forces.append(np.array(runner.last_result.device_force_n))
+
+    def on_tick(_t: float, _r: object, _res: object) -> None:
+        pass
+
+    runner.run(1.5, on_tick=None if lean else on_tick, on_arm=on_arm)
+    assert runner.last_result is not None
+    return readings + forces, np.array(runner.force_n), np.array(runner.last_result._f)
+
+
+def test_lean_headless_loop_gives_the_generic_loops_floats() -> None:
+    # With no per-tick hook the runner skips building per-tick records; nothing else may
+    # change: the same arm readings, forces and final record, bit for bit.
+    for method in ("dynamic", "static"):
+        a, fa, ra = _trace(True, method)
+        b, fb, rb = _trace(False, method)
+        assert len(a) == len(b) > 100
+        assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+        np.testing.assert_array_equal(fa, fb)
+        np.testing.assert_array_equal(ra, rb)
+        forces = np.array(a[len(a) // 2 + 1 :])  # after the readings (one fewer force)
+        assert forces.shape[1] == 3 and np.abs(forces).max() > 0.1  # the walls pushed
