@@ -678,7 +678,7 @@ def _numba_kernel() -> Callable[..., None] | None:
 
 
 def loop_kernel() -> Callable[..., None]:
-    """The spread kernel ``(d, v, *SpreadModel.kernel_args, out) -> None``.
+    """The spread kernel ``(d, v, *SpreadModel.kernel_args, out) -> None`` (12 tables).
 
     Compiled when numba is available (else the same function in Python); ``d`` and
     ``v`` are (B,) float64 inputs and ``out`` the (B,) spreads it writes.
@@ -718,11 +718,15 @@ def _kernel_loop(
     mf: FloatArray,
     tab: FloatArray,
     fallback: float,
+    peak: IntArray,
     out: FloatArray,
 ) -> None:  # pragma: no cover - runs compiled; parity-tested through SpreadModel
     """Loop kernel (numba): skfuzzy's algorithm literally, per input.
 
-    ``*_lim`` = (lo, hi, 1 / step). Crossings are found per term,
+    ``*_lim`` = (lo, hi, 1 / step); ``peak`` (To,) is the sample index of each output
+    term's maximum. The first and last samples at or above a term's cut are found by
+    bisection on either side of its peak (the sampled terms rise then fall, checked
+    at compile time, so this finds what a scan would). Crossings are found per term,
     sorted by (interval, position), and merged into a walk over the universe that
     accumulates trapezoid area and moment.
     """
@@ -757,15 +761,27 @@ def _kernel_loop(
             c = cuts[o]
             if c <= 0.0:
                 continue
-            first = -1
-            last = -1
-            for k in range(n):
-                if mf[o, k] >= c:
-                    if first < 0:
-                        first = k
-                    last = k
-            if first < 0:
+            p = peak[o]
+            if mf[o, p] < c:
                 continue
+            lo = 0
+            hi = p
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if mf[o, mid] >= c:
+                    hi = mid
+                else:
+                    lo = mid + 1
+            first = lo
+            lo = p
+            hi = n - 1
+            while lo < hi:
+                mid = (lo + hi + 1) // 2
+                if mf[o, mid] >= c:
+                    lo = mid
+                else:
+                    hi = mid - 1
+            last = lo
             if first > 0:
                 k = first - 1
                 cq[nc] = u[k] + (c - mf[o, k]) * (u[k + 1] - u[k]) / (mf[o, k + 1] - mf[o, k])
@@ -860,6 +876,7 @@ class SpreadModel:
             np.ascontiguousarray(c.mf),
             c.tab,
             c.fallback,
+            np.argmax(c.mf, axis=1).astype(np.int64),
         )
         if kernel is not None:
             self._spread_flat(np.zeros(1), np.zeros(1))  # JIT compile now, not in the loop

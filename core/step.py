@@ -815,6 +815,7 @@ def _step_py(
     fz8: FloatArray,
     fz9: FloatArray,
     fz10: float,
+    fz11: IntArray,
 ) -> tuple[int, int, int, FloatArray, IntArray]:
     """One step in phases, writing the record ``rec`` (layout ``_O_*``).
 
@@ -876,7 +877,8 @@ def _step_py(
             v_flat = np.abs(vel).reshape(-1)
             spread = np.empty(n)
             _fuzzy_kernel(
-                d_flat, v_flat, fz0, fz1, fz2, fz3, fz4, fz5, fz6, fz7, fz8, fz9, fz10, spread,
+                d_flat, v_flat, fz0, fz1, fz2, fz3, fz4, fz5, fz6, fz7, fz8, fz9, fz10, fz11,
+                spread,
             )  # fmt: skip
             _put3(rec, _O_SPREAD, spread)
     vel = rec[_O_VEL : _O_VEL + 9].reshape((3, 3))
