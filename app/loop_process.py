@@ -218,12 +218,16 @@ class _LoopStats:
         return _LoopStats(window, np.zeros(window), np.zeros(window), np.zeros(2001, np.int64))
 
     def add(self, t_s: float, step_s: float, late_s: float = 0.0) -> None:
-        i = self.count % self.window
+        count = self.count
+        i = count % self.window
         self.step_s[i] = step_s
         self.tick_t_s[i] = t_s
-        self.count += 1
+        self.count = count + 1
         late_us = late_s * 1e6
-        self.late_hist[min(int(late_us / self.LATE_BIN_US), self.late_hist.size - 1)] += 1
+        hist = self.late_hist
+        k = int(late_us / self.LATE_BIN_US)
+        last = hist.size - 1
+        hist[k if k < last else last] += 1
         if late_us > 1000.0:
             self.late_1ms += 1
 
@@ -543,48 +547,49 @@ class Engine:
 
         Nothing raises out of here: a device or step failure trips a fault instead.
         """
+        # This runs every millisecond: locals instead of repeated attribute look-ups,
+        # and no list of reasons unless something is wrong.
         self.t_s = now_s
-        reasons: list[str] = []
+        watch = self.watch
+        haptic_bad = ""
         reading: HapticReading | None = None
         try:
             reading = self.haptic.exchange(self.force_n, now_s)
         except Exception as exc:
             self._haptic_failed = True
-            reasons.append(self.watch.haptic_failed(exc))
+            haptic_bad = watch.haptic_failed(exc)
         else:
             self._haptic_failed = False
-            bad = self.watch.check_haptic(reading, now_s)
-            if bad:
-                reasons.append(bad)
-            else:
+            haptic_bad = watch.check_haptic(reading, now_s)
+            if not haptic_bad:
                 self.device_position = np.asarray(reading.position_m, dtype=np.float64)
         q_meas = None
         try:
             arm_reading = self.arm.read(now_s)
         except Exception as exc:
-            reasons.append(self.watch.arm_failed(exc))
+            arm_bad = watch.arm_failed(exc)
         else:
-            bad = self.watch.check_arm(arm_reading, now_s)
-            if bad:
-                reasons.append(bad)
-            elif arm_reading.fresh:
+            arm_bad = watch.check_arm(arm_reading, now_s)
+            if not arm_bad and arm_reading.fresh:
                 q_meas = np.asarray(arm_reading.q_rad, dtype=np.float64)
                 self.q_measured = q_meas
-        if reasons:
-            self.trip("; ".join(reasons))
+        if haptic_bad or arm_bad:
+            self.trip("; ".join(r for r in (haptic_bad, arm_bad) if r))
             return
         assert reading is not None
-        pressed = reading.buttons & ~self._buttons
-        self._buttons = reading.buttons
+        buttons = reading.buttons
+        pressed = buttons & ~self._buttons
+        self._buttons = buttons
         if pressed & CENTRE_BUTTON:
             self.estop("emergency stop from the Falcon's centre button")
         if self.status != "running":
             self.force_n = np.zeros(3)
             self.shaper.zero()
             return
+        source = self.dynamic if self.method == "dynamic" else self.static
         try:
             result, self.state = self.controller.step(
-                self.state, self.device_position, dt_s, self.source, q_meas
+                self.state, self.device_position, dt_s, source, q_meas
             )
         except Exception as exc:  # a fault must zero the force, not kill the loop
             self.trip(f"step: {type(exc).__name__}: {exc}")
@@ -594,18 +599,20 @@ class Engine:
         if shaped.nonfinite:
             self.trip(f"step: non-finite device force {np.asarray(result.device_force_n).tolist()}")
             return
-        self.force_limited += int(shaped.limited)
+        if shaped.limited:
+            self.force_limited += 1
         self.force_n = shaped.force_n
         cmd = self.guard.check(result.ik.q_rad, dt_s)
-        if cmd.outcome not in ("ok", "capturing"):
-            self.arm_last_issue = f"{cmd.outcome}: {cmd.reason}"
+        outcome = cmd.outcome
+        if outcome != "ok" and outcome != "capturing":
+            self.arm_last_issue = f"{outcome}: {cmd.reason}"
         if not cmd.send:
             self.arm_refused += 1
             return
         try:
             self.arm.set_target(cmd.q_rad, now_s)
         except Exception as exc:
-            self.trip(self.watch.arm_failed(exc))
+            self.trip(watch.arm_failed(exc))
 
     def after_tick(self, start_s: float, work_s: float, late_s: float = 0.0) -> None:
         """Timing of a tick just run (the scheduler calls this): statistics and overruns."""

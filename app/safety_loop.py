@@ -36,6 +36,8 @@ from drivers.base import ArmReading, FloatArray, HapticReading
 
 log = logging.getLogger("fuzzyforce.safety")
 
+_F64 = np.dtype(np.float64)
+
 #: Falcon button bit of the centre button (the emergency stop on the grip).
 CENTRE_BUTTON = 0x4
 
@@ -222,6 +224,10 @@ class Watchdogs:
         self.config = config
         self._q_lo = np.asarray(q_min_rad, dtype=np.float64) - config.arm_q_margin_rad
         self._q_hi = np.asarray(q_max_rad, dtype=np.float64) + config.arm_q_margin_rad
+        # Float copies for the per-tick checks: numpy's overhead dominates on 3 values.
+        self._q_lo_t = tuple(float(x) for x in self._q_lo.reshape(-1))
+        self._q_hi_t = tuple(float(x) for x in self._q_hi.reshape(-1))
+        self._pos_lim_m = float(config.max_device_position_m)
         self.overruns = 0
         self.last_work_s = 0.0
         self.haptic_fresh_s: float | None = None
@@ -244,6 +250,22 @@ class Watchdogs:
         return self._haptic_problem
 
     def _haptic_reason(self, reading: HapticReading, now_s: float) -> str:
+        p = reading.position_m
+        if type(p) is np.ndarray and p.dtype is _F64 and p.shape == (3,):
+            # The hot path: a good float64 (3,) reading is accepted with float checks;
+            # anything doubtful goes through the full checks below for the reason.
+            x, y, z = p.tolist()
+            lim = self._pos_lim_m
+            if (
+                math.isfinite(x + y + z)
+                and -lim <= x <= lim
+                and -lim <= y <= lim
+                and -lim <= z <= lim
+            ):
+                return self._haptic_time(reading, now_s)
+        return self._haptic_checked(reading, now_s)
+
+    def _haptic_checked(self, reading: HapticReading, now_s: float) -> str:
         try:
             p = np.asarray(reading.position_m, dtype=np.float64)
         except (TypeError, ValueError):
@@ -255,6 +277,10 @@ class Watchdogs:
         lim = self.config.max_device_position_m
         if float(np.abs(p).max()) > lim:
             return f"haptic device: garbage reading (position {p.tolist()} m beyond {lim:g} m)"
+        return self._haptic_time(reading, now_s)
+
+    def _haptic_time(self, reading: HapticReading, now_s: float) -> str:
+        """The checks after the position's: buttons, sample time, freshness."""
         b = reading.buttons
         if isinstance(b, bool) or not isinstance(b, int) or b & ~0xF:
             return f"haptic device: garbage reading (button mask {b!r})"
@@ -289,6 +315,28 @@ class Watchdogs:
         return self._arm_problem
 
     def _arm_reason(self, reading: ArmReading, now_s: float) -> str:
+        q = reading.q_rad
+        lo, hi = self._q_lo_t, self._q_hi_t
+        if (
+            type(q) is np.ndarray
+            and q.dtype is _F64
+            and q.shape == (3,)
+            and len(lo) == 3
+            and len(hi) == 3
+        ):
+            # The hot path, as for the haptic reading: accept with float checks, else
+            # the full checks below say what is wrong.
+            a, b, c = q.tolist()
+            if (
+                math.isfinite(a + b + c)
+                and lo[0] <= a <= hi[0]
+                and lo[1] <= b <= hi[1]
+                and lo[2] <= c <= hi[2]
+            ):
+                return self._arm_time(reading, now_s)
+        return self._arm_checked(reading, now_s)
+
+    def _arm_checked(self, reading: ArmReading, now_s: float) -> str:
         try:
             q = np.asarray(reading.q_rad, dtype=np.float64)
         except (TypeError, ValueError):
@@ -299,6 +347,10 @@ class Watchdogs:
             return f"arm: non-finite joint angles {q.tolist()}"
         if bool(np.any(q < self._q_lo) or np.any(q > self._q_hi)):
             return f"arm: garbage measurement (joint angles {np.round(q, 3).tolist()} rad)"
+        return self._arm_time(reading, now_s)
+
+    def _arm_time(self, reading: ArmReading, now_s: float) -> str:
+        """The freshness check after the angles'."""
         if self.arm_fresh_s is None or reading.fresh:
             self.arm_fresh_s = now_s
         age = now_s - self.arm_fresh_s

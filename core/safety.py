@@ -21,9 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from core.kinematics import ArmGeometry, forward, inverse
+from core.kinematics import ArmGeometry, _pose_k, inverse
 
 FloatArray = NDArray[np.float64]
+Vec3 = tuple[float, float, float]
+
+_F64 = np.dtype(np.float64)
 
 #: CHAI3D's stable stiffness for the Falcon at a 1 kHz servo rate, N/m (HARDWARE.md).
 FALCON_K_MAX_1KHZ_N_PER_M = 3000.0
@@ -36,6 +39,22 @@ class SafetyConfigError(ValueError):
 def _check(name: str, value: float, ok: bool, what: str) -> None:
     if not (math.isfinite(value) and ok):
         raise SafetyConfigError(f"{name}: must be finite and {what}, got {value!r}")
+
+
+def _floats3(x: object) -> Vec3 | None:
+    """``x`` as three floats when it flattens to 3 values, else None (the hot path first).
+
+    The same values as ``np.asarray(x, dtype=np.float64).reshape(-1)``'s entries, which
+    is what the slow path computes; conversion errors propagate as they did.
+    """
+    if type(x) is np.ndarray and x.dtype is _F64 and x.shape == (3,):
+        a, b, c = x.tolist()
+        return (a, b, c)
+    arr = np.asarray(x, dtype=np.float64).reshape(-1)
+    if arr.shape != (3,):
+        return None
+    a, b, c = arr.tolist()
+    return (float(a), float(b), float(c))
 
 
 def stiffness_for_rate(
@@ -137,14 +156,16 @@ class ForceShaper:
 
     def __init__(self, config: ShaperConfig | None = None) -> None:
         self.config = config if config is not None else ShaperConfig()
-        self._prev_force_n: FloatArray = np.zeros(3)
-        self._prev_p_m: FloatArray | None = None
+        # The previous output and grip position as float triples: the filter runs every
+        # haptic tick, and numpy's per-call overhead on 3-vectors was most of its cost.
+        self._prev_f: Vec3 = (0.0, 0.0, 0.0)
+        self._prev_p: Vec3 | None = None
         self._since_reset_s = math.inf  # the first start is not a reset: no fade
 
     @property
     def force_n(self) -> FloatArray:
         """(3,) the latest output, device frame, newtons."""
-        return self._prev_force_n.copy()
+        return np.array(self._prev_f, dtype=np.float64)
 
     @property
     def fade(self) -> float:
@@ -159,8 +180,8 @@ class ForceShaper:
 
     def zero(self) -> None:
         """Make the output zero at once (a fault or an emergency stop)."""
-        self._prev_force_n = np.zeros(3)
-        self._prev_p_m = None
+        self._prev_f = (0.0, 0.0, 0.0)
+        self._prev_p = None
 
     def reset(self) -> None:
         """Restart from zero force with the fade-in ramp (after a fault or stop is cleared)."""
@@ -179,37 +200,38 @@ class ForceShaper:
         Returns:
             The :class:`ShapedForce`; its ``force_n`` is also kept as the previous output.
         """
-        # Plain float arithmetic on the three components: this runs every haptic tick,
-        # and numpy's per-call overhead on 3-vectors was most of its cost.
+        # Plain float arithmetic on the three components (see __init__).
         cfg = self.config
         dt = dt_s if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
-        target = np.asarray(force_n, dtype=np.float64).reshape(-1)
-        p = np.asarray(p_in_device, dtype=np.float64).reshape(-1)
-        tx = ty = tz = 0.0
+        target = _floats3(force_n)
+        p = _floats3(p_in_device)
+        tx = ty = tz = px = py = pz = 0.0
         nonfinite = True
-        if target.shape == (3,) and p.shape == (3,):
-            tx, ty, tz = float(target[0]), float(target[1]), float(target[2])
-            px, py, pz = float(p[0]), float(p[1]), float(p[2])
-            nonfinite = not all(map(math.isfinite, (tx, ty, tz, px, py, pz)))
+        if target is not None and p is not None:
+            tx, ty, tz = target
+            px, py, pz = p
+            # A finite sum proves all six finite; only a non-finite one needs the look.
+            nonfinite = not math.isfinite(tx + ty + tz + px + py + pz) and not all(
+                map(math.isfinite, (tx, ty, tz, px, py, pz))
+            )
         if nonfinite:
             tx = ty = tz = 0.0
         norm = math.hypot(tx, ty, tz)
-        clamped = norm > cfg.limit_n
+        limit_n = cfg.limit_n
+        clamped = norm > limit_n
         if clamped:
-            k = cfg.limit_n / norm if norm > 0.0 else 0.0
+            k = limit_n / norm if norm > 0.0 else 0.0
             tx, ty, tz = tx * k, ty * k, tz * k
 
-        self._since_reset_s += dt
-        fade = self.fade
+        since = self._since_reset_s + dt
+        self._since_reset_s = since
+        fade_in_s = cfg.fade_in_s
+        fade = 1.0 if fade_in_s <= 0.0 else min(1.0, since / fade_in_s)
         tx, ty, tz = tx * fade, ty * fade, tz * fade
 
-        prev = self._prev_force_n
-        fx, fy, fz = float(prev[0]), float(prev[1]), float(prev[2])
-        if nonfinite or self._prev_p_m is None:
-            moved_m = 0.0
-        else:
-            q = self._prev_p_m
-            moved_m = math.hypot(px - float(q[0]), py - float(q[1]), pz - float(q[2]))
+        fx, fy, fz = self._prev_f
+        q = None if nonfinite else self._prev_p
+        moved_m = 0.0 if q is None else math.hypot(px - q[0], py - q[1], pz - q[2])
         allowed_n = min(cfg.slew_n_per_s * dt, cfg.k_max_n_per_m * moved_m + cfg.drift_n_per_s * dt)
         cx, cy, cz = tx - fx, ty - fy, tz - fz
         size = math.hypot(cx, cy, cz)
@@ -219,15 +241,17 @@ class ForceShaper:
             cx, cy, cz = cx * k, cy * k, cz * k
         ox, oy, oz = fx + cx, fy + cy, fz + cz
         out_norm = math.hypot(ox, oy, oz)
-        if out_norm > cfg.limit_n:
-            k = cfg.limit_n / out_norm
+        if out_norm > limit_n:
+            k = limit_n / out_norm
             ox, oy, oz = ox * k, oy * k, oz * k
         if not (math.isfinite(ox) and math.isfinite(oy) and math.isfinite(oz)):
             ox = oy = oz = 0.0
-        self._prev_force_n = np.array((ox, oy, oz), dtype=np.float64)
+        self._prev_f = (ox, oy, oz)
         if not nonfinite:
-            self._prev_p_m = np.array((px, py, pz), dtype=np.float64)
-        return ShapedForce(self._prev_force_n.copy(), nonfinite, clamped, limited, fade)
+            self._prev_p = (px, py, pz)
+        return ShapedForce(
+            np.array(self._prev_f, dtype=np.float64), nonfinite, clamped, limited, fade
+        )
 
 
 # ------------------------------------------------------------------ the arm
@@ -340,31 +364,47 @@ class ArmGuard:
         self._lo = np.asarray(config.box_lo_in_base, dtype=np.float64)
         self._hi = np.asarray(config.box_hi_in_base, dtype=np.float64)
         # Float tuples for the per-tick checks (numpy's overhead dominates on 3 values).
-        self._lo_t = tuple(float(x) for x in self._lo)
-        self._hi_t = tuple(float(x) for x in self._hi)
-        self._q_min_t = tuple(float(x) for x in self._q_min)
-        self._q_max_t = tuple(float(x) for x in self._q_max)
-        self._last: FloatArray = np.clip(
-            np.asarray(q_start_rad, dtype=np.float64), self._q_min, self._q_max
-        )
+        self._lo_t = _as_vec3(self._lo)
+        self._hi_t = _as_vec3(self._hi)
+        self._q_min_t = _as_vec3(self._q_min)
+        self._q_max_t = _as_vec3(self._q_max)
+        # The box widened by the default tolerance of the inside test, precomputed.
+        self._lo_tol_t = _as_vec3(self._lo - 1e-9)
+        self._hi_tol_t = _as_vec3(self._hi + 1e-9)
+        # Forward kinematics of a checked command: the kernel :func:`core.kinematics.forward`
+        # runs (the same numbers), into a reused buffer, without building an ArmPose.
+        self._packed = geom.packed
+        self._pose_buf: FloatArray = np.empty(33)
+        self._tip_view = self._pose_buf[9:12]  # the tip in the pose kernel's layout
+        last = np.clip(np.asarray(q_start_rad, dtype=np.float64), self._q_min, self._q_max)
+        self._last_t: Vec3 = _as_vec3(last)
         self.capturing = True
 
     @property
     def last_q_rad(self) -> FloatArray:
         """(3,) the last command sent (or the start reference), radians."""
-        return self._last.copy()
+        return np.array(self._last_t, dtype=np.float64)
 
     def reset(self, q_rad: FloatArray) -> None:
         """Measure the next step from ``q_rad`` (3,), radians (the arm's measured pose)."""
         q = np.asarray(q_rad, dtype=np.float64)
         if q.shape == (3,) and np.isfinite(q).all():
-            self._last = np.clip(q, self._q_min, self._q_max)
+            self._last_t = _as_vec3(np.clip(q, self._q_min, self._q_max))
         self.capturing = True
 
-    def _inside(self, q_rad: FloatArray, tol_m: float = 1e-9) -> bool:
-        tip = forward(self.geom, q_rad).tip_in_base
+    def _tip(self, q0: float, q1: float, q2: float) -> list[float]:
+        """The tip of the joint angles (rad), base frame, metres: ``forward(...).tip_in_base``."""
+        _pose_k(self._packed, q0, q1, q2, self._pose_buf, 0)
+        tip: list[float] = self._tip_view.tolist()
+        return tip
+
+    def _inside(self, q: Vec3 | list[float], tol_m: float = 1e-9) -> bool:
+        x, y, z = self._tip(q[0], q[1], q[2])
+        if tol_m == 1e-9:
+            lo, hi = self._lo_tol_t, self._hi_tol_t
+            return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1] and lo[2] <= z <= hi[2]
         lo, hi = self._lo_t, self._hi_t
-        return all(lo[i] - tol_m <= float(tip[i]) <= hi[i] + tol_m for i in range(3))
+        return all(lo[i] - tol_m <= (x, y, z)[i] <= hi[i] + tol_m for i in range(3))
 
     def check(self, q_rad: FloatArray, dt_s: float) -> ArmCommand:
         """Decide what to send for the target ``q_rad`` (3,), radians.
@@ -377,44 +417,66 @@ class ArmGuard:
         Returns:
             The :class:`ArmCommand`; when ``send`` is True its ``q_rad`` becomes the reference.
         """
-        q = np.asarray(q_rad, dtype=np.float64).reshape(-1)
-        if q.shape != (3,) or not all(math.isfinite(float(x)) for x in q):
-            return ArmCommand(self.last_q_rad, False, "refused", f"q_rad: not 3 finite angles: {q}")
+        qs = _floats3(q_rad)
+        if qs is None or not (
+            math.isfinite(qs[0] + qs[1] + qs[2])
+            or all(math.isfinite(x) for x in qs)  # a sum can overflow: look closer
+        ):
+            q_bad = np.asarray(q_rad, dtype=np.float64).reshape(-1)
+            why = f"q_rad: not 3 finite angles: {q_bad}"
+            return ArmCommand(self.last_q_rad, False, "refused", why)
         outcome, reason = "ok", ""
-        qs = [float(x) for x in q]
-        cl = [
-            min(max(x, lo), hi) for x, lo, hi in zip(qs, self._q_min_t, self._q_max_t, strict=True)
-        ]
-        if cl != qs:
+        q0, q1, q2 = qs
+        lo0, lo1, lo2 = self._q_min_t
+        hi0, hi1, hi2 = self._q_max_t
+        # min(max(x, lo), hi) unrolled (hi > lo is validated).
+        c0 = lo0 if q0 < lo0 else (hi0 if q0 > hi0 else q0)
+        c1 = lo1 if q1 < lo1 else (hi1 if q1 > hi1 else q1)
+        c2 = lo2 if q2 < lo2 else (hi2 if q2 > hi2 else q2)
+        q: Vec3 | list[float] = qs
+        if c0 != q0 or c1 != q1 or c2 != q2:
+            cl = (c0, c1, c2)
             j = max(range(3), key=lambda i: abs(cl[i] - qs[i]))
             outcome = "clipped"
             lo, hi = self._q_min_t[j], self._q_max_t[j]
             reason = f"joint {j} target {qs[j]:.3f} rad outside [{lo:.3f}, {hi:.3f}]"
-            q = np.array(cl, dtype=np.float64)
+            q = cl
         if not self._inside(q):
-            tip = forward(self.geom, q).tip_in_base
-            ik = inverse(self.geom, np.clip(tip, self._lo, self._hi), q_hint_rad=self._last)
-            q = ik.q_rad if self._inside(ik.q_rad, 1e-6) else self._last.copy()
+            # Rare: the nearest pose on the box, by inverse kinematics from the last command.
+            tip = np.array(self._tip(q[0], q[1], q[2]), dtype=np.float64)
+            last_arr = self.last_q_rad
+            ik = inverse(self.geom, np.clip(tip, self._lo, self._hi), q_hint_rad=last_arr)
+            q_ik: list[float] = ik.q_rad.tolist()
+            q = q_ik if self._inside(q_ik, 1e-6) else self._last_t
             outcome = "held"
             reason = f"tip {np.round(tip, 4).tolist()} m outside the workspace box"
-        last = self._last
-        jump = max(abs(float(q[i]) - float(last[i])) for i in range(3))
+        l0, l1, l2 = self._last_t
+        jump = max(abs(q[0] - l0), abs(q[1] - l1), abs(q[2] - l2))
+        max_step = self.config.max_step_rad
         if self.capturing:
-            if jump <= self.config.max_step_rad:
+            if jump <= max_step:
                 self.capturing = False
             else:
                 dt = dt_s if math.isfinite(dt_s) and dt_s > 0.0 else 0.0
-                move = min(self.config.capture_rad_per_s * dt, self.config.max_step_rad)
-                q = self._last + np.clip(q - self._last, -move, move)
-                self._last = np.asarray(q, dtype=np.float64)
+                move = min(self.config.capture_rad_per_s * dt, max_step)
+                # numpy as ever here (a few hundred ticks after a start or reset).
+                last = self.last_q_rad
+                q_arr = np.array(q, dtype=np.float64)
+                self._last_t = _as_vec3(last + np.clip(q_arr - last, -move, move))
                 why = f"travelling to the requested pose, {jump:.3f} rad to go"
                 return ArmCommand(self.last_q_rad, True, "capturing", why)
-        if jump > self.config.max_step_rad:
+        if jump > max_step:
             return ArmCommand(
                 self.last_q_rad,
                 False,
                 "refused",
-                f"jump of {jump:.3f} rad exceeds the {self.config.max_step_rad:.3f} rad step",
+                f"jump of {jump:.3f} rad exceeds the {max_step:.3f} rad step",
             )
-        self._last = np.asarray(q, dtype=np.float64).copy()
-        return ArmCommand(self.last_q_rad, True, outcome, reason)
+        last_t = self._last_t = (q[0], q[1], q[2])
+        return ArmCommand(np.array(last_t, dtype=np.float64), True, outcome, reason)
+
+
+def _as_vec3(a: FloatArray) -> Vec3:
+    """A (3,) float array as a float triple."""
+    x, y, z = a.tolist()
+    return (float(x), float(y), float(z))

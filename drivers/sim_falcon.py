@@ -77,7 +77,8 @@ def lissajous(
         phase_rad: (3,) phase per axis, radians.
 
     Returns:
-        ``f(t_s) -> (3,)`` position in the device frame, metres.
+        ``f(t_s) -> (3,)`` position in the device frame, metres (a :class:`Lissajous`,
+        whose :meth:`Lissajous.floats` gives the same numbers as a float triple).
     """
     arrays = {}
     for name, value in (
@@ -90,17 +91,55 @@ def lissajous(
         if a.shape != (3,) or not np.all(np.isfinite(a)):
             raise SimFalconError(f"{name}: expected 3 finite numbers, got {value!r}")
         arrays[name] = a
-    c, amp, w, ph = (
-        arrays["centre_in_device"],
-        arrays["amplitude_m"],
-        2.0 * np.pi * arrays["freq_hz"],
-        arrays["phase_rad"],
+    return Lissajous(
+        _floats3(arrays["centre_in_device"], "centre_in_device"),
+        _floats3(arrays["amplitude_m"], "amplitude_m"),
+        _floats3(2.0 * np.pi * arrays["freq_hz"], "freq_hz"),
+        _floats3(arrays["phase_rad"], "phase_rad"),
     )
 
-    def f(t_s: float) -> FloatArray:
-        return np.asarray(c + amp * np.sin(w * t_s + ph), dtype=np.float64)
 
-    return f
+class Lissajous:
+    """The trajectory :func:`lissajous` returns: ``c + a sin(w t + phase)`` per axis.
+
+    Plain float arithmetic per axis (``math.sin``): the demo hand evaluates it every
+    millisecond, and three-element numpy arithmetic cost more than the rest of the
+    exchange. Each axis is computed in the same order of operations as the former
+    numpy expression ``c + amp * np.sin(w * t + ph)``.
+
+    Args:
+        centre_in_device: centre per axis, device frame, metres.
+        amplitude_m: amplitude per axis, metres.
+        omega_rad_per_s: angular frequency per axis, ``2 pi f``, radians/second.
+        phase_rad: phase per axis, radians.
+    """
+
+    __slots__ = ("_a", "_c", "_ph", "_w")
+
+    def __init__(
+        self,
+        centre_in_device: tuple[float, float, float],
+        amplitude_m: tuple[float, float, float],
+        omega_rad_per_s: tuple[float, float, float],
+        phase_rad: tuple[float, float, float],
+    ) -> None:
+        self._c = centre_in_device
+        self._a = amplitude_m
+        self._w = omega_rad_per_s
+        self._ph = phase_rad
+
+    def floats(self, t_s: float) -> tuple[float, float, float]:
+        """The position at ``t_s`` seconds as three floats, device frame, metres."""
+        c, a, w, ph, sin = self._c, self._a, self._w, self._ph, math.sin
+        return (
+            c[0] + a[0] * sin(w[0] * t_s + ph[0]),
+            c[1] + a[1] * sin(w[1] * t_s + ph[1]),
+            c[2] + a[2] * sin(w[2] * t_s + ph[2]),
+        )
+
+    def __call__(self, t_s: float) -> FloatArray:
+        """(3,) the position at ``t_s`` seconds, device frame, metres."""
+        return np.array(self.floats(float(t_s)), dtype=np.float64)
 
 
 class ScriptedHand:
@@ -113,12 +152,15 @@ class ScriptedHand:
 
     def __init__(self, trajectory: Trajectory) -> None:
         self._f = trajectory
+        # A Lissajous gives float triples directly (no array to build and unpack).
+        self._floats = trajectory.floats if isinstance(trajectory, Lissajous) else None
         self.t_s = 0.0
         self._x = self._evaluate(0.0)
 
     def _evaluate(self, t_s: float) -> tuple[float, float, float]:
-        x = _floats3(self._f(t_s), "trajectory")
-        if not all(math.isfinite(c) for c in x):
+        fl = self._floats
+        x = fl(t_s) if fl is not None else _floats3(self._f(t_s), "trajectory")
+        if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
             raise SimFalconError(f"trajectory: f({t_s}) must give 3 finite metres, got {x!r}")
         return x
 
@@ -139,12 +181,12 @@ class ScriptedHand:
     def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
         """Clip the scripted position to the box; True if it was outside."""
         x = self._x
-        clipped = tuple(
-            min(max(x[i], float(lo_in_device[i])), float(hi_in_device[i])) for i in range(3)
-        )
-        if clipped == x:
+        x0 = min(max(x[0], float(lo_in_device[0])), float(hi_in_device[0]))
+        x1 = min(max(x[1], float(lo_in_device[1])), float(hi_in_device[1]))
+        x2 = min(max(x[2], float(lo_in_device[2])), float(hi_in_device[2]))
+        if x0 == x[0] and x1 == x[1] and x2 == x[2]:
             return False
-        self._x = (clipped[0], clipped[1], clipped[2])
+        self._x = (x0, x1, x2)
         return True
 
 

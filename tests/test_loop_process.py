@@ -10,6 +10,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -140,7 +141,8 @@ def test_validate_params_accepts_exactly_the_range(name: str, x: float) -> None:
 
 
 def test_validators_name_the_field() -> None:
-    for bad in ({}, [], {"bogus": 1.0}, {"gain": True}, {"gain": "1"}):
+    bads: tuple[object, ...] = ({}, [], {"bogus": 1.0}, {"gain": True}, {"gain": "1"})
+    for bad in bads:
         with pytest.raises(CommandError):
             validate_params(bad)
     with pytest.raises(CommandError, match="method"):
@@ -220,3 +222,101 @@ def test_log_threshold_params_refuse_values_that_would_overflow(name: str, value
     with pytest.raises(CommandError, match=name):
         validate_params({name: value})
     assert validate_params({name: 1e-6}) == {name: 1e-6}
+
+
+# ------------------------------------------------------------------ per-tick fast paths
+
+ODD = st.one_of(
+    st.floats(-2.0, 2.0),
+    st.sampled_from([1.0, -1.0, 1.0000001, float("nan"), float("inf"), -float("inf"), 0.0]),
+)
+
+
+@given(
+    st.lists(st.tuples(st.lists(ODD, min_size=3, max_size=3), st.booleans()), max_size=30),
+    st.sampled_from([1.0, 0.5, float("nan")]),
+)
+def test_watchdogs_fast_path_equals_the_generic_checks(
+    readings: list[tuple[list[float], bool]], lim: float
+) -> None:
+    """Float64 (3,) readings take a quick accept; lists take numpy's checks: same answers."""
+    from app.safety_loop import WatchdogConfig, Watchdogs
+    from core.kinematics import ArmGeometry
+    from drivers.base import ArmReading, HapticReading
+
+    geom = ArmGeometry.default()
+    cfg = WatchdogConfig(max_device_position_m=lim, arm_q_margin_rad=0.5)
+    lo, hi = np.array(geom.q_min_rad), np.array(geom.q_max_rad)
+    fast, generic = Watchdogs(cfg, lo, hi), Watchdogs(cfg, lo, hi)
+    for k, (x, fresh) in enumerate(readings):
+        now = k * 1e-3
+        h_fast = fast.check_haptic(HapticReading(np.array(x), 0, True, now), now)
+        h_gen = generic.check_haptic(HapticReading(x, 0, True, now), now)  # type: ignore[arg-type]
+        assert h_fast == h_gen
+        q = (np.array(x) * 2.0).tolist()
+        a_fast = fast.check_arm(ArmReading(np.array(q), now, fresh), now)
+        a_gen = generic.check_arm(ArmReading(q, now, fresh), now)
+        assert a_fast == a_gen
+        assert fast.summary() == generic.summary() and fast.cause() == generic.cause()
+
+
+def test_watchdog_messages_are_unchanged() -> None:
+    from app.safety_loop import WatchdogConfig, Watchdogs
+    from drivers.base import ArmReading, HapticReading
+
+    w = Watchdogs(WatchdogConfig(), np.zeros(3), np.ones(3))
+    bad_p = HapticReading(np.array([0.0, np.nan, 0.1]), 0, True, 0.0)
+    assert w.check_haptic(bad_p, 0.0) == "haptic device: non-finite position [0.0, nan, 0.1]"
+    far = HapticReading(np.array([0.0, 1.5, 0.1]), 0, True, 0.0)
+    assert w.check_haptic(far, 0.0) == (
+        "haptic device: garbage reading (position [0.0, 1.5, 0.1] m beyond 1 m)"
+    )
+    assert w.check_haptic(HapticReading(np.zeros(3), 0x10, True, 0.0), 0.0) == (
+        "haptic device: garbage reading (button mask 16)"
+    )
+    assert w.check_arm(ArmReading(np.array([0.5, 2.2, 0.5]), 0.0), 0.0) == (
+        "arm: garbage measurement (joint angles [0.5, 2.2, 0.5] rad)"
+    )
+    assert w.check_arm(ArmReading(np.array([0.5, 1.9, 0.5]), 0.0), 0.0) == ""
+
+
+def test_lissajous_floats_are_the_numpy_formula() -> None:
+    """The demo trajectory in plain floats: the numbers of ``c + a * np.sin(w t + ph)``."""
+    from drivers.sim_falcon import Lissajous, lissajous
+
+    f = lissajous()
+    assert isinstance(f, Lissajous)
+    c, a = np.array([0.0, 0.0, 0.125]), np.array([0.03, 0.02, 0.015])
+    w, ph = 2.0 * np.pi * np.array([0.10, 0.13, 0.07]), np.array([0.0, np.pi / 2.0, 0.0])
+    t = np.linspace(0.0, 600.0, 2001)
+    ours = np.array([f(float(x)) for x in t])
+    assert ours.shape == (2001, 3) and ours.dtype == np.float64
+    assert ours.tolist() == [list(f.floats(float(x))) for x in t]
+    # numpy's own sin may differ from libm's by an ulp on some CPUs (SIMD kernels).
+    np.testing.assert_array_max_ulp(ours, c + a * np.sin(w * t[:, None] + ph), maxulp=2)
+
+
+def test_engine_demo_is_the_same_with_the_generic_trajectory_path() -> None:
+    """The scripted hand's float path (a Lissajous) and its generic path (any f(t)) agree
+    bit for bit through whole engine ticks: forces sent, arm targets, snapshots."""
+    from app.assemble import motor_map_for
+    from app.loop_process import Engine
+    from core.kinematics import ArmGeometry
+    from drivers.faults import FaultyArm, FaultyHaptic
+    from drivers.sim_arm import SimArm
+    from drivers.sim_falcon import ScriptedHand, SimFalcon, lissajous
+
+    runs = []
+    for hand in (ScriptedHand(lissajous()), ScriptedHand(lambda t: lissajous()(t))):
+        haptic = FaultyHaptic(SimFalcon(hand, max_force_n=8.0))
+        arm = FaultyArm(SimArm(motor_map_for(ArmGeometry.default())))
+        e = Engine({"scene": "corridor", "fade_in_s": 0.05}, haptic=haptic, arm=arm)
+        for i in range(500):
+            e.tick(i * 1e-3, 1e-3)
+            e.after_tick(i * 1e-3, 1e-4, 0.0)
+        snap = e.snapshot()
+        runs.append((np.array(haptic.sent_n), np.array(arm.targets), snap))
+    (f1, q1, s1), (f2, q2, s2) = runs
+    assert f1.tobytes() == f2.tobytes() and q1.tobytes() == q2.tobytes()
+    assert float(np.abs(f1).max()) > 0.1 and len(q1) > 400  # it did push and move
+    assert json.dumps(s1, sort_keys=True) == json.dumps(s2, sort_keys=True)

@@ -5,6 +5,7 @@ workspace box, refused jumps and the capture after a reset."""
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import numpy as np
 import pytest
@@ -175,3 +176,110 @@ def test_guard_captures_after_reset_at_the_capture_rate() -> None:
     assert outcomes[0].q_rad[0] == pytest.approx(q0[0] + 1e-3)  # 1 rad/s
     assert outcomes[-1].outcome == "ok" and outcomes[-1].q_rad[0] == pytest.approx(target[0])
     assert not guard.check(np.array([np.nan, 0.0, 0.0]), 1e-3).send
+
+
+# ------------------------------------------------------------------ fast paths
+
+# The filters take float64 (3,) arrays on a fast path of plain floats; anything else
+# (lists, other dtypes, (1, 3) arrays) goes through numpy. Both must decide alike.
+
+SEQ = st.lists(
+    st.tuples(
+        st.lists(st.one_of(st.floats(-20.0, 20.0), ANY_FLOAT), min_size=3, max_size=3),
+        POS,
+        st.sampled_from([1e-3, 0.0, 2e-3, float("nan"), -1.0]),
+    ),
+    min_size=1,
+    max_size=30,
+)
+
+
+@given(SEQ)
+def test_shaper_fast_path_equals_the_generic_path(ticks: list[Any]) -> None:
+    fast, generic = ForceShaper(ShaperConfig(fade_in_s=0.01)), ForceShaper(ShaperConfig())
+    generic.configure(fast.config)
+    fast.reset()
+    generic.reset()
+    for f, p, dt in ticks:
+        a = fast.shape(np.array(f), np.array(p), dt)
+        b = generic.shape([f], p, dt)  # type: ignore[arg-type]  # numpy route
+        assert a.force_n.tobytes() == b.force_n.tobytes()
+        assert (a.nonfinite, a.clamped, a.limited, a.fade) == (
+            b.nonfinite,
+            b.clamped,
+            b.limited,
+            b.fade,
+        )
+        assert fast.force_n.tobytes() == a.force_n.tobytes()
+    assert fast.force_n is not fast.force_n  # a copy each time: the state stays private
+
+
+def test_shaper_flags_a_sum_that_overflows_as_finite() -> None:
+    """Six finite values whose sum overflows are still finite (the quick test is not final)."""
+    big = [1.7e308, 1.7e308, 0.0]
+    fast, generic = ForceShaper(), ForceShaper()
+    out = fast.shape(np.array(big), np.zeros(3), 1e-3)
+    ref = generic.shape([big], [0.0, 0.0, 0.0], 1e-3)  # type: ignore[arg-type]
+    assert not out.nonfinite and out.clamped and np.isfinite(out.force_n).all()
+    assert out.force_n.tobytes() == ref.force_n.tobytes() and not ref.nonfinite
+
+
+TARGETS = st.lists(
+    st.one_of(
+        st.lists(st.floats(-0.15, 0.15), min_size=3, max_size=3),  # small steps
+        st.lists(st.floats(-4.0, 4.0), min_size=3, max_size=3),  # jumps, limits, box
+        st.lists(ANY_FLOAT, min_size=3, max_size=3),
+    ),
+    min_size=1,
+    max_size=25,
+)
+
+
+@given(TARGETS)
+def test_guard_fast_path_equals_the_generic_path(steps: list[list[float]]) -> None:
+    q0 = np.array(GEOM.q_home_rad)
+    tip = forward(GEOM, q0).tip_in_base
+    cfg = ArmGuardConfig.for_arm(
+        GEOM,
+        tuple(tip - 0.1),
+        tuple(tip + 0.05),
+        max_step_rad=0.3,
+    )
+    fast, generic = ArmGuard(GEOM, cfg, q0), ArmGuard(GEOM, cfg, q0)
+    outcomes = set()
+    for d in steps:
+        target = fast.last_q_rad + np.array(d)
+        a = fast.check(target, 0.02)
+        b = generic.check([target.tolist()], 0.02)  # type: ignore[arg-type]
+        assert (a.outcome, a.reason, a.send) == (b.outcome, b.reason, b.send)
+        assert a.q_rad.tobytes() == b.q_rad.tobytes()
+        assert fast.last_q_rad.tobytes() == generic.last_q_rad.tobytes()
+        outcomes.add(a.outcome)
+    a.q_rad[:] = 99.0  # the command is the caller's: the reference does not move
+    assert not np.any(fast.last_q_rad == 99.0)
+
+
+def test_guard_tip_is_forward_kinematics_exactly() -> None:
+    guard = ArmGuard(GEOM, ArmGuardConfig.for_arm(GEOM), np.array(GEOM.q_home_rad))
+    rng = np.random.default_rng(3)
+    for q in rng.uniform(Q_LO, Q_HI, (200, 3)):
+        assert guard._tip(*q.tolist()) == forward(GEOM, q).tip_in_base.tolist()
+
+
+def test_guard_outcomes_and_messages_are_unchanged() -> None:
+    """Each outcome with its exact message (the console shows them)."""
+    q0 = np.array(GEOM.q_home_rad)
+    over = q0.copy()
+    over[1] = Q_HI[1] + 0.01
+    clipped = tracking_guard(q0, max_step_rad=10.0).check(over, 1e-3)
+    assert clipped.outcome == "clipped"
+    assert clipped.reason == (
+        f"joint 1 target {over[1]:.3f} rad outside [{Q_LO[1]:.3f}, {Q_HI[1]:.3f}]"
+    )
+    guard = tracking_guard(q0, max_step_rad=0.1)
+    jump = guard.check(q0 + np.array([0.0, 0.25, 0.0]), 1e-3)
+    assert jump.reason == "jump of 0.250 rad exceeds the 0.100 rad step"
+    bad = guard.check(np.array([np.nan, 0.0, 1.0]), 1e-3)
+    assert (bad.outcome, bad.reason) == ("refused", "q_rad: not 3 finite angles: [nan  0.  1.]")
+    short = guard.check(np.zeros(2), 1e-3)
+    assert short.reason == "q_rad: not 3 finite angles: [0. 0.]"
