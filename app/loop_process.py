@@ -602,7 +602,7 @@ class Engine:
         if shaped.limited:
             self.force_limited += 1
         self.force_n = shaped.force_n
-        cmd = self.guard.check(result.ik.q_rad, dt_s)
+        cmd = self.guard.check(result.q_rad, dt_s)
         outcome = cmd.outcome
         if outcome != "ok" and outcome != "capturing":
             self.arm_last_issue = f"{outcome}: {cmd.reason}"
@@ -705,20 +705,30 @@ def _snapshot(e: Engine) -> dict[str, Any]:
     }
 
 
-def _raise_priority(nice: int) -> str:
+def _raise_priority(nice: int, realtime: int = 0) -> str:
     """Ask the OS to favour the loop over the server, browsers and viser; '' when done.
 
     A 1 kHz loop sharing a small machine with a software-rendering browser loses
-    ticks to plain CPU contention; a lower nice value (needs privileges) fixes most
-    of that. Without the privilege the loop runs at normal priority, and says so.
+    ticks to plain CPU contention. Real-time priority (``SCHED_FIFO`` at
+    ``realtime``, Linux, needs privileges) lets a waking tick preempt everything
+    else; failing that, a lower nice value fixes most of it. Without either
+    privilege the loop runs at normal priority, and says so.
     """
-    if nice >= 0 or not hasattr(os, "setpriority"):
-        return ""
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError as exc:
-        return f"loop priority unchanged (nice {nice} refused: {exc.strerror})"
-    return ""
+    notes = []
+    if realtime > 0 and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime))
+        except (OSError, ValueError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) else str(exc)
+            notes.append(f"loop real-time priority refused ({reason}); using nice")
+        else:
+            return ""
+    if nice < 0 and hasattr(os, "setpriority"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError as exc:
+            notes.append(f"loop priority unchanged (nice {nice} refused: {exc.strerror})")
+    return "; ".join(notes)
 
 
 def _child_main(
@@ -731,42 +741,49 @@ def _child_main(
     # Ctrl-C reaches the whole process group; the parent decides when the loop stops
     # (after zeroing the force), so the child ignores it instead of dying mid-tick.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    note = _raise_priority(int(options.get("loop_nice", -10)))
     try:
         engine = Engine(options)
         rules = engine.systems.to_dict()
     except Exception as exc:
         events.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
+    # Only now: building the engine (loading or compiling kernels) takes seconds, and
+    # must not run at real-time priority.
+    note = _raise_priority(int(options.get("loop_nice", -10)), int(options.get("loop_realtime", 0)))
     if note:
         engine.notes.append(note)
     events.send(("ready", {"snapshot": engine.snapshot(), "rules": rules}))
     snap_every = max(1, round(engine.hz / float(options.get("snapshot_hz", 60.0))))
     spin_s = float(options.get("loop_spin_us", 200.0)) * 1e-6
     scheduler = TickScheduler(WallClock(spin_s), 1.0 / engine.hz)
-    try:
-        for n in itertools.count():
-            if stop.is_set():
-                break
-            # Commands apply here, between two steps, never inside one.
-            while commands.poll(0):
-                cid, kind, payload = commands.recv()
-                try:
-                    result = engine.apply(kind, payload)
-                    if kind == "set_rules":
-                        result["rules"] = engine.systems.to_dict()
-                    # A fresh snapshot first, so a read right after the ack sees the edit.
-                    events.send(("snapshot", engine.snapshot()))
-                    events.send(("ack", cid, True, result))
-                except CommandError as exc:
-                    events.send(("ack", cid, False, {"field": exc.field, "reason": exc.reason}))
-                except Exception as exc:
-                    events.send(("ack", cid, False, {"field": "", "reason": repr(exc)}))
-            status = engine.status
-            scheduler.run_tick(engine)
-            # A change of status is published at once, not at the next snapshot slot.
-            if n % snap_every == 0 or engine.status != status:
+    ticks = itertools.count()
+    status = engine.status
+
+    def between() -> None:
+        # Runs after each tick, in the slack before the next deadline (never inside a
+        # step): publish the state, then apply commands.
+        n = next(ticks)
+        # A change of status is published at once, not at the next snapshot slot.
+        if n % snap_every == 0 or engine.status != status:
+            events.send(("snapshot", engine.snapshot()))
+        while commands.poll(0):
+            cid, kind, payload = commands.recv()
+            try:
+                result = engine.apply(kind, payload)
+                if kind == "set_rules":
+                    result["rules"] = engine.systems.to_dict()
+                # A fresh snapshot first, so a read right after the ack sees the edit.
                 events.send(("snapshot", engine.snapshot()))
+                events.send(("ack", cid, True, result))
+            except CommandError as exc:
+                events.send(("ack", cid, False, {"field": exc.field, "reason": exc.reason}))
+            except Exception as exc:
+                events.send(("ack", cid, False, {"field": "", "reason": repr(exc)}))
+
+    try:
+        while not stop.is_set():
+            status = engine.status
+            scheduler.run_tick(engine, between)
     except (BrokenPipeError, EOFError, OSError):
         pass  # the parent went away: fall through to zero the force
     finally:

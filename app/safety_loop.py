@@ -26,7 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -129,11 +129,13 @@ class TickScheduler:
         self.deadline_s = clock.now()
         self._prev_s: float | None = None
 
-    def run_tick(self, target: TickTarget) -> None:
-        """Run one tick, then wait for the next deadline.
+    def run_tick(self, target: TickTarget, between: Callable[[], None] | None = None) -> None:
+        """Run one tick, then ``between`` (housekeeping), then wait for the next deadline.
 
         The target learns each tick's work time and how late it started after its
-        deadline (its lateness: the loop's jitter).
+        deadline (its lateness: the loop's jitter). Housekeeping runs in the slack
+        before the next deadline, so that its cost delays no tick (done after the
+        wait, it would make the next tick late by as much).
         """
         start = self.clock.now()
         late = max(0.0, start - self.deadline_s)
@@ -141,6 +143,8 @@ class TickScheduler:
         target.tick(start, dt)
         end = self.clock.now()
         target.after_tick(start, end - start, late)
+        if between is not None:
+            between()
         self._prev_s = start
         self.deadline_s += self.period_s
         slack = self.deadline_s - self.clock.now()

@@ -113,6 +113,12 @@ class Settings(BaseSettings):
             (punctual ticks for some CPU; 0 sleeps all the way), microseconds.
         loop_nice: the loop process's nice value (lower runs first; below 0 needs
             privileges and is skipped, with a note in the state, without them).
+        loop_realtime: real-time priority (Linux ``SCHED_FIFO``, 1-99) for the loop
+            process, so that the server, the 3D view and a browser on the same machine
+            cannot delay a tick; 0 leaves the normal scheduler. Needs privileges
+            (root or CAP_SYS_NICE); without them the loop keeps ``loop_nice`` and says
+            so in the state. The loop sleeps every period, and Linux reserves 5 % of
+            each second for other tasks, so the machine stays usable.
         viser: start the viser 3D view (tests may turn it off).
         auth: ``auto`` (a token is required unless ``host`` is loopback), ``on`` (always
             required) or ``off`` (never; refused unless ``host`` is loopback). See
@@ -146,6 +152,7 @@ class Settings(BaseSettings):
     snapshot_hz: float = Field(default=60.0, gt=0.0, le=1000.0)
     scene_hz: float = Field(default=30.0, gt=0.0, le=120.0)
     loop_nice: int = Field(default=-10, ge=-20, le=19)
+    loop_realtime: int = Field(default=10, ge=0, le=99)
     loop_spin_us: float = Field(default=200.0, ge=0.0, le=1000.0)
     viser: bool = True
     auth: Literal["auto", "on", "off"] = "auto"
@@ -228,5 +235,6 @@ class Settings(BaseSettings):
             "loop_hz": self.loop_hz,
             "snapshot_hz": self.snapshot_hz,
             "loop_nice": self.loop_nice,
+            "loop_realtime": self.loop_realtime,
             "loop_spin_us": self.loop_spin_us,
         }

@@ -369,6 +369,7 @@ class StepResult:
 
     Attributes:
         target_in_base: (3,) desired end-effector position from the device.
+        q_rad: (3,) the predicted joint angles, radians (the same as ``ik.q_rad``).
         ik: the inverse-kinematics result (``ik.reachable`` False: held at nearest pose).
         pose: predicted arm pose at t+1.
         proximity: nearby (component, obstacle) pairs of the prediction.
@@ -412,6 +413,11 @@ class StepResult:
     @property
     def target_in_base(self) -> FloatArray:
         return self._f[_O_TARGET : _O_TARGET + 3]
+
+    @property
+    def q_rad(self) -> FloatArray:
+        """(3,) the predicted joint angles (``ik.q_rad``, without building the IK record)."""
+        return self._f[_O_IK : _O_IK + 3]
 
     @property
     def ik(self) -> IKResult:

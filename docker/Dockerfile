@@ -25,6 +25,12 @@ RUN python -m pip install . && rm -rf /opt/fuzzyforce/build
 USER fuzzyforce
 WORKDIR /home/fuzzyforce
 
+# numba compiles the 1 kHz kernels once and keeps them on disk. The installed
+# package is root's, so the cache lives in the user's home; building an Engine here
+# compiles everything the loop uses, so the container starts in seconds.
+ENV NUMBA_CACHE_DIR=/home/fuzzyforce/.cache/numba
+RUN python -c "from app.loop_process import Engine; from app.settings import Settings; Engine(Settings(viser=False).loop_options()).close()"
+
 # 8000: the console. FastAPI also proxies the viser view under /viser/, so this
 # one port is all a browser needs; viser itself listens on 8080 inside.
 EXPOSE 8000

@@ -10,6 +10,10 @@ services:
     environment:
       # Leave unset to have a token generated and printed at start (docker logs).
       FUZZYFORCE_TOKEN: "${FUZZYFORCE_TOKEN:-}"
+    # Lets the control loop take real-time priority (Settings.loop_realtime); without
+    # it the loop runs at normal priority and says so in its state.
+    cap_add:
+      - SYS_NICE
     restart: unless-stopped
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/info', timeout=2)"]

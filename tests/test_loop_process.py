@@ -320,3 +320,28 @@ def test_engine_demo_is_the_same_with_the_generic_trajectory_path() -> None:
     assert f1.tobytes() == f2.tobytes() and q1.tobytes() == q2.tobytes()
     assert float(np.abs(f1).max()) > 0.1 and len(q1) > 400  # it did push and move
     assert json.dumps(s1, sort_keys=True) == json.dumps(s2, sort_keys=True)
+
+
+def test_loop_priority_is_real_time_when_allowed_else_says_why() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import os; from app.loop_process import _raise_priority; "
+        "note = _raise_priority(-5, 7); "
+        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, repr(note))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    ).stdout.split(maxsplit=1)
+    fifo, note = out[0] == "True", out[1].strip()
+    # Real-time and no note, or the normal scheduler and a note naming the refusal.
+    assert (fifo and note == "''") or (not fifo and "real-time priority refused" in note)
+    out0 = subprocess.run(
+        [sys.executable, "-c", code.replace("(-5, 7)", "(0, 0)")],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    ).stdout.split(maxsplit=1)
+    assert out0[0] == "False" and out0[1].strip() == "''"  # both off: nothing asked
