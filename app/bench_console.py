@@ -295,6 +295,12 @@ def _phase(c: httpx.Client, duration_s: float, during: Callable[[], None] | None
         "step_us_p50": statistics.median(s["step_us_p50"] for s in samples),
         "step_us_p99": max(s["step_us_p99"] for s in samples),
         "deadline_misses": b["deadline_misses"] - a["deadline_misses"],
+        # Lateness: the worst one-second window's p99 sampled in the phase, and the
+        # share of the phase's ticks that started more than 1 ms late.
+        "lateness_us_p99": max(s.get("lateness_us_p99_window", 0.0) for s in samples),
+        "late_1ms_pct": 100.0
+        * (b["late_1ms_ticks"] - a["late_1ms_ticks"])
+        / max(1, b["ticks"] - a["ticks"]),
         "faulted": any(s["status"] == "faulted" for s in samples),
         "duration_s": time.monotonic() - t0,
     }
@@ -304,8 +310,9 @@ def section_console(opts: _Opts) -> dict[str, Any]:
     """The loop's rate before, while and after a browser-like client and an API hammer.
 
     Returns flat figures: ``{before,while,after}_{rate_hz, rate_hz_min, step_us_p50,
-    step_us_p99, deadline_misses}``, the hammer's request count, rate and latency
-    p50/p99 (ms), its 5xx count, and the WebSocket message rates.
+    step_us_p99, deadline_misses, lateness_us_p99, late_1ms_pct}``, the hammer's
+    request count, rate and latency p50/p99 (ms), its 5xx count, and the WebSocket
+    message rates.
     """
     phase_s = 1.5 if opts.quick else 3.0
     n_requests = 300 if opts.quick else 2000

@@ -206,6 +206,7 @@ class _LoopStats:
     step_s: FloatArray
     tick_t_s: FloatArray
     late_hist: NDArray[np.int64]
+    late_s: FloatArray | None = None
     count: int = 0
     deadline_misses: int = 0
     late_1ms: int = 0
@@ -215,13 +216,17 @@ class _LoopStats:
     @staticmethod
     def create(window: int) -> _LoopStats:
         # Bins of 10 µs up to 20 ms; the last bin holds everything later.
-        return _LoopStats(window, np.zeros(window), np.zeros(window), np.zeros(2001, np.int64))
+        return _LoopStats(
+            window, np.zeros(window), np.zeros(window), np.zeros(2001, np.int64), np.zeros(window)
+        )
 
     def add(self, t_s: float, step_s: float, late_s: float = 0.0) -> None:
         count = self.count
         i = count % self.window
         self.step_s[i] = step_s
         self.tick_t_s[i] = t_s
+        if self.late_s is not None:
+            self.late_s[i] = late_s
         self.count = count + 1
         late_us = late_s * 1e6
         hist = self.late_hist
@@ -260,6 +265,10 @@ class _LoopStats:
         ts = self.tick_t_s[:n] if self.count < self.window else self.tick_t_s
         span = float(ts.max() - ts.min())
         p50, p99 = np.percentile(steps, [50.0, 99.0]) * 1e6
+        if self.late_s is not None:
+            late_window = self.late_s[:n] if self.count < self.window else self.late_s
+            # Over the last window of ticks (~1 s): what a bench phase samples.
+            late["lateness_us_p99_window"] = float(np.percentile(late_window, 99.0) * 1e6)
         return {
             "rate_hz": (n - 1) / span if span > 0 else 0.0,
             "step_us_p50": float(p50),

@@ -24,6 +24,13 @@ class LoopStatsOut(BaseModel):
     step_us_p99: float = Field(description="99th percentile step time, microseconds")
     deadline_misses: int = Field(description="ticks that started more than a period late")
     ticks: int = 0
+    lateness_us_p50: float = Field(0.0, description="median tick lateness since start, µs")
+    lateness_us_p99: float = Field(0.0, description="99th percentile tick lateness since start, µs")
+    lateness_us_p99_window: float = Field(
+        0.0, description="99th percentile tick lateness over the last second, µs"
+    )
+    late_1ms_ticks: int = Field(0, description="ticks that started more than 1 ms late")
+    late_1ms_pct: float = Field(0.0, description="share of ticks more than 1 ms late, %")
 
 
 class ComponentOut(BaseModel):
