@@ -114,6 +114,34 @@ class Centreline:
         seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
         return Centreline(p, np.concatenate(([0.0], np.cumsum(seg))))
 
+    def progress(self, q: np.ndarray) -> float:
+        """Arc length of the point of the line nearest to one point (3,), metres.
+
+        :meth:`project`'s arc length for a single point, in plain floats (it runs at
+        every arm measurement of a trial); equal to it within rounding.
+        """
+        x, y, z = (float(v) for v in q)
+        pts = self.points.tolist()
+        best_d2, best_s = math.inf, 0.0
+        last = len(pts) - 2
+        for k in range(last + 1):
+            ax, ay, az = pts[k]
+            bx, by, bz = pts[k + 1]
+            dx, dy, dz = bx - ax, by - ay, bz - az
+            length = math.sqrt(dx * dx + dy * dy + dz * dz)
+            t = ((x - ax) * dx + (y - ay) * dy + (z - az) * dz) / length
+            # The first and last segments extend beyond the ends (as in project).
+            lo = -math.inf if k == 0 else 0.0
+            hi = math.inf if k == last else length
+            t = min(max(t, lo), hi)
+            ex = ax + t * dx / length - x
+            ey = ay + t * dy / length - y
+            ez = az + t * dz / length - z
+            d2 = ex * ex + ey * ey + ez * ez
+            if d2 < best_d2:
+                best_d2, best_s = d2, float(self.s_vertex[k]) + t
+        return best_s
+
     def project(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length (M,) of the nearest point and distance (M,) from the line, for (M, 3).
 
@@ -287,7 +315,7 @@ def run_trial(asm: Assembly, method: str, seed: int, time_limit_s: float) -> Tri
             forces.append(0.0)
             lateral.append(0.0)
             spreads.append(0.0)
-        last["s"] = float(line.project(pose.tip_in_base)[0][0])
+        last["s"] = line.progress(pose.tip_in_base)
 
     def stop(_t: float) -> bool:
         return bool(last["s"] > s_last + 1e-3) or collisions > 0

@@ -92,3 +92,15 @@ def test_corridor_task_geometry_and_the_operator_it_gives(asm) -> None:  # type:
     assert op.length_m == pytest.approx(0.195 / 2.0)
     assert op.width_at(0.0) == pytest.approx(0.035)
     assert op.width_at(op.length_m) == pytest.approx(0.01)
+
+
+def test_centreline_progress_is_projects_arc_length() -> None:
+    from app.experiment import Centreline
+
+    rng = np.random.default_rng(5)
+    for n in (2, 3, 7):
+        line = Centreline.of(np.cumsum(rng.normal(scale=0.05, size=(n, 3)), axis=0))
+        q = rng.normal(scale=0.1, size=(200, 3)) + line.points.mean(axis=0)
+        want = line.project(q)[0]
+        got = np.array([line.progress(p) for p in q])
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
