@@ -39,6 +39,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import struct
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -50,6 +51,8 @@ import fcl
 import numpy as np
 import trimesh
 from numpy.typing import ArrayLike, NDArray
+
+from core.jit import compile_kernel
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -282,10 +285,13 @@ def segment_rotation(axis: ArrayLike) -> FloatArray:
     return np.array([[xx, yx, ux], [xy, yy, uy], [xz, yz, uz]], dtype=np.float64)
 
 
-def _segment_frame(ux: float, uy: float, uz: float) -> tuple[float, ...]:
+def _segment_frame_py(
+    ux: float, uy: float, uz: float
+) -> tuple[float, float, float, float, float, float, float, float, float]:
     """The columns x, y, z (9 floats) of :func:`segment_rotation` for the axis (ux, uy, uz)."""
     # Scalar maths: this runs per component per query, where numpy's per-call
-    # overhead on 3-vectors (cross, norm) costs more than the arithmetic.
+    # overhead on 3-vectors (cross, norm) costs more than the arithmetic. Compiled
+    # below (bit-identical: no fastmath), so the query kernel can call it.
     n = math.sqrt(ux * ux + uy * uy + uz * uz)
     if n < 1e-12:
         return (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -299,6 +305,9 @@ def _segment_frame(ux: float, uy: float, uz: float) -> tuple[float, ...]:
     xx, xy, xz = xx / m, xy / m, xz / m
     yx, yy, yz = uy * xz - uz * xy, uz * xx - ux * xz, ux * xy - uy * xx
     return (xx, xy, xz, yx, yy, yz, ux, uy, uz)
+
+
+_segment_frame = compile_kernel(_segment_frame_py)
 
 
 def segment_quat_wxyz(ux: float, uy: float, uz: float) -> tuple[float, float, float, float]:
@@ -647,12 +656,173 @@ class Proximity:
 
     @staticmethod
     def empty() -> Proximity:
-        z3 = np.zeros((0, 3), dtype=np.float64)
-        zi = np.zeros(0, dtype=np.int64)
-        return Proximity(zi, zi.copy(), z3, z3.copy(), np.zeros(0), z3.copy(), z3.copy())
+        """No pairs: every array has P = 0 (each its own array)."""
+        z3 = np.zeros((4, 0, 3), dtype=np.float64)
+        zi = np.zeros((2, 0), dtype=np.int64)
+        return Proximity._of(zi[0], zi[1], z3[0], z3[1], np.zeros(0), z3[2], z3[3])
+
+    @staticmethod
+    def _of(
+        component: IntArray,
+        obstacle: IntArray,
+        p_component: FloatArray,
+        p_obstacle: FloatArray,
+        signed_distance_m: FloatArray,
+        separation: FloatArray,
+        normal: FloatArray,
+    ) -> Proximity:
+        """The record of these (already consistent) arrays, without ``__init__``.
+
+        A frozen dataclass's ``__init__`` sets each field through
+        ``object.__setattr__``, which costs more than the rest of a small query's
+        bookkeeping; filling the instance dict directly gives the same object.
+        """
+        prox: Proximity = object.__new__(Proximity)
+        prox.__dict__.update(
+            component=component,
+            obstacle=obstacle,
+            p_component=p_component,
+            p_obstacle=p_obstacle,
+            signed_distance_m=signed_distance_m,
+            separation=separation,
+            normal=normal,
+        )
+        return prox
 
     def __len__(self) -> int:
         return int(self.component.shape[0])
+
+
+# ------------------------------------------------------------------ query kernels
+#
+# The per-query work around FCL's calls is a few dozen float operations per
+# component and per pair; numpy's per-call overhead on such tiny arrays cost more
+# than FCL itself, so it is done by two small compiled kernels instead (no
+# fastmath: bit-identical to the numpy expressions they replace).
+
+_segment_quat = compile_kernel(segment_quat_wxyz)
+
+# One narrow-phase hit, as query packs it: component and obstacle index (exact as
+# float64), signed distance, p_component (3), p_obstacle (3).
+_HIT_FLOATS = 9
+_pack_hit_head = struct.Struct("3d").pack
+
+
+def _capsule_pose_py(
+    ax: float,
+    ay: float,
+    az: float,
+    bx: float,
+    by: float,
+    bz: float,
+    grow_m: float,
+    halves_out: FloatArray,
+    mid_out: FloatArray,
+) -> tuple[float, float, float, float, float]:
+    """Broad-phase volume and FCL pose of one capsule component.
+
+    Args:
+        ax, ay, az: first end of the capsule axis, base frame, metres.
+        bx, by, bz: second end.
+        grow_m: radius + reach, metres: how far the volume reaches past the axis.
+        halves_out: (3,) written: the query volume's half extents (axis-aligned),
+            metres, at least 1e-9.
+        mid_out: (3,) written: the axis midpoint, base frame, metres.
+
+    Returns:
+        (w, x, y, z, length_m): the capsule's rotation as a unit quaternion
+        (:func:`segment_quat_wxyz` of the axis) and its axis length, metres.
+    """
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    # An ellipsoid's AABB with identity rotation is exactly its radii: the volume
+    # covers the capsule grown by its reach.
+    halves_out[0] = max(0.5 * abs(ux) + grow_m, 1e-9)
+    halves_out[1] = max(0.5 * abs(uy) + grow_m, 1e-9)
+    halves_out[2] = max(0.5 * abs(uz) + grow_m, 1e-9)
+    mid_out[0] = 0.5 * (ax + bx)
+    mid_out[1] = 0.5 * (ay + by)
+    mid_out[2] = 0.5 * (az + bz)
+    qw, qx, qy, qz = _segment_quat(ux, uy, uz)
+    return qw, qx, qy, qz, math.sqrt(ux * ux + uy * uy + uz * uz)
+
+
+def _pairs_from_hits_py(
+    hits: FloatArray, points_out: FloatArray, dist_out: FloatArray, index_out: IntArray
+) -> int:
+    """The :class:`Proximity` arrays of P packed narrow-phase hits, sorted by (c, k).
+
+    Args:
+        hits: (P * 9,) rows of (component c, obstacle k, signed distance m,
+            p_component (3), p_obstacle (3)), base frame, metres, in any order.
+        points_out: (4, P, 3) written: p_component, p_obstacle, separation
+            ``p_component - p_obstacle`` and normal, base frame.
+        dist_out: (P,) written: signed distance, metres.
+        index_out: (3, P) written: component, obstacle, and in its first I entries
+            the pairs whose separation or distance is too short to give the normal
+            (their normal rows are placeholders; see contact_normal).
+
+    Returns:
+        I, the number of such pairs.
+    """
+    n = hits.shape[0] // _HIT_FLOATS
+    # Insertion sort of the rows by (component, obstacle): P is a handful.
+    order = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c_i, k_i = hits[i * _HIT_FLOATS], hits[i * _HIT_FLOATS + 1]
+        j = i
+        while j > 0:
+            prev = order[j - 1] * _HIT_FLOATS
+            if hits[prev] < c_i or (hits[prev] == c_i and hits[prev + 1] < k_i):
+                break
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = i
+    n_irregular = 0
+    for i in range(n):
+        row = order[i] * _HIT_FLOATS
+        index_out[0, i] = int(hits[row])
+        index_out[1, i] = int(hits[row + 1])
+        d = hits[row + 2]
+        dist_out[i] = d
+        for j in range(3):
+            points_out[0, i, j] = hits[row + 3 + j]
+            points_out[1, i, j] = hits[row + 6 + j]
+            points_out[2, i, j] = points_out[0, i, j] - points_out[1, i, j]
+        s0, s1, s2 = points_out[2, i, 0], points_out[2, i, 1], points_out[2, i, 2]
+        # In the order numpy's SIMD einsum sums three squares, (x^2 + z^2) + y^2, so
+        # the normals are bit-identical to the vectorised numpy version this replaced.
+        sep_norm = math.sqrt((s0 * s0 + s2 * s2) + s1 * s1)
+        # Separated: s/|s|; penetrating: -s/|s| (see contact_normal).
+        scale = (1.0 if d > 0 else -1.0) / max(sep_norm, CONTACT_EPS_M)
+        for j in range(3):
+            points_out[3, i, j] = points_out[2, i, j] * scale
+        if sep_norm <= CONTACT_EPS_M or abs(d) <= CONTACT_EPS_M:
+            index_out[2, n_irregular] = i
+            n_irregular += 1
+    return n_irregular
+
+
+_capsule_pose = compile_kernel(_capsule_pose_py)
+_pairs_from_hits = compile_kernel(_pairs_from_hits_py)
+_KERNELS_WARM = False
+
+
+def _warm_kernels() -> None:
+    """Compile (or load from the disk cache) every kernel signature the query uses.
+
+    Once per process, from CollisionWorld.__init__: never in the control loop. The
+    query passes its own writable (3,) buffers to _capsule_pose and a read-only
+    array over bytes to _pairs_from_hits, so one signature each serves every call.
+    """
+    global _KERNELS_WARM
+    if _KERNELS_WARM:
+        return
+    _segment_frame(0.0, 0.0, 1.0)
+    segment_quat_wxyz(0.0, 0.0, 1.0)
+    _capsule_pose(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.1, np.empty(3), np.empty(3))
+    hits = np.frombuffer(bytes(8 * _HIT_FLOATS), dtype=np.float64)
+    _pairs_from_hits(hits, np.empty((4, 1, 3)), np.empty(1), np.empty((3, 1), dtype=np.int64))
+    _KERNELS_WARM = True
 
 
 class CollisionWorld:
@@ -671,6 +841,7 @@ class CollisionWorld:
     """
 
     def __init__(self, scene: Scene) -> None:
+        _warm_kernels()
         self.scene = scene
         self.narrow_phase_calls = 0
         self.last_candidates = 0
@@ -691,11 +862,23 @@ class CollisionWorld:
         # Component capsules, rebuilt only when a radius or length changes.
         self._components: list[tuple[float, float, Any, Any]] = []
         # One broad-phase query volume per component, resized and moved in place
-        # (building fcl objects and transforms costs more than the tree query itself).
-        self._query_volumes: list[tuple[Any, Any]] = []
+        # (building fcl objects and transforms costs more than the tree query
+        # itself), with its (3,) half-extent and midpoint buffers.
+        self._query_volumes: list[tuple[Any, Any, FloatArray, FloatArray]] = []
+        # The broad phase's callback only records: the narrow phase runs afterwards
+        # with the component's capsule, not with the inflated query volume. No
+        # obstacle is an ellipsoid, so the node type tells the query volume apart.
         self._candidates: list[Any] = []
+        append = self._candidates.append
+        volume_type = fcl.NODE_TYPE.GEOM_ELLIPSOID
+
+        def record(o1: Any, o2: Any, _data: Any) -> bool:
+            append(o2 if o1.getNodeType() == volume_type else o1)
+            return False
+
+        self._record_candidate = record
         # Requests are only read by fcl.distance, so two shared ones serve every call;
-        # results are not (see _narrow_phase).
+        # results are not (see query).
         self._request = fcl.DistanceRequest(enable_nearest_points=True)
         self._request_signed = fcl.DistanceRequest(
             enable_nearest_points=True, enable_signed_distance=True
@@ -711,53 +894,13 @@ class CollisionWorld:
             self._components[c] = (radius_m, length_m, geom, obj)
         return geom, obj
 
-    def _query_volume(self, c: int, half_extents_m: FloatArray, centre: FloatArray) -> Any:
-        """Component ``c``'s broad-phase volume, an ellipsoid with these radii at ``centre``."""
+    def _query_volume(self, c: int) -> tuple[Any, Any, FloatArray, FloatArray]:
+        """Component ``c``'s broad-phase ellipsoid, its object and (3,) radii/centre buffers."""
         while len(self._query_volumes) <= c:
             geom = fcl.Ellipsoid(1.0, 1.0, 1.0)
-            self._query_volumes.append((geom, fcl.CollisionObject(geom, fcl.Transform())))
-        geom, obj = self._query_volumes[c]
-        geom.radii = half_extents_m
-        geom.computeLocalAABB()
-        obj.setTranslation(centre)  # also recomputes the world AABB from the new radii
-        return obj
-
-    def _record_candidate(self, o1: Any, o2: Any, _data: Any) -> bool:
-        # The broad phase only records: the narrow phase runs afterwards with the
-        # component's capsule, not with the inflated query volume.
-        query_type = fcl.NODE_TYPE.GEOM_ELLIPSOID
-        self._candidates.append(o2 if o1.getNodeType() == query_type else o1)
-        return False
-
-    def _narrow_phase(
-        self, obj_c: Any, geom_c: Any, cand: Any
-    ) -> tuple[int, FloatArray, FloatArray, float]:
-        """Nearest points and signed distance of one (component, candidate) pair.
-
-        Returns:
-            (obstacle index, p_component (3,), p_obstacle (3,), signed distance m).
-        """
-        # First without signed distance: python-fcl 0.7 then uses FCL's closed-form
-        # sphere/capsule routines, exact to 1e-16 m, while the signed path runs GJK
-        # and is off by up to ~3e-4 m on those shapes (measured; boxes, cylinders
-        # and convex meshes give identical results either way). Only when the
-        # shapes touch or overlap (FCL returns -1 or a negative value) is the signed
-        # query needed for the penetration depth and the deepest points.
-        # A fresh result each time: fcl.distance keeps a result's old minimum, so a
-        # reused result would report a stale pair. (The request is only read.)
-        result = fcl.DistanceResult()
-        d = float(fcl.distance(obj_c, cand, self._request, result))
-        self.narrow_phase_calls += 1
-        if d <= CONTACT_EPS_M:
-            result = fcl.DistanceResult()
-            d = float(fcl.distance(obj_c, cand, self._request_signed, result))
-            self.narrow_phase_calls += 1
-        # Which side is the obstacle: python-fcl reports the geometries back; a
-        # geometry identity is the only handle the broad-phase copies keep.
-        k = self._index_of_geom[id(result.o2 if result.o1 is geom_c else result.o1)]
-        p_c: FloatArray = result.nearest_points[0]  # new float64 (3,) arrays
-        p_k: FloatArray = result.nearest_points[1]
-        return k, p_c, p_k, d
+            obj = fcl.CollisionObject(geom, fcl.Transform())
+            self._query_volumes.append((geom, obj, np.empty(3), np.empty(3)))
+        return self._query_volumes[c]
 
     def query(
         self,
@@ -787,92 +930,109 @@ class CollisionWorld:
         radii = np.asarray(radii_m, dtype=np.float64)
         if radii.shape != (n_c,):
             raise ValueError(f"radii_m: must have shape ({n_c},), got {radii.shape}")
-        reach = np.broadcast_to(np.asarray(reach_m, dtype=np.float64), (n_c,))
-        # One reduction per check: this runs every few ticks, and numpy's per-call
-        # overhead on (3, 2, 3) arrays is most of the cost of a validation.
-        if not math.isfinite(float(seg.sum()) + float(radii.sum())):
+        # Plain floats from here on: C is 1 to 3, where numpy's per-call overhead is
+        # most of the cost of every reduction and elementwise operation.
+        if isinstance(reach_m, float | int):
+            reach_l = [float(reach_m)] * n_c
+        else:
+            reach_l = np.broadcast_to(np.asarray(reach_m, dtype=np.float64), (n_c,)).tolist()
+        seg_l: list[list[list[float]]] = seg.tolist()
+        radii_l: list[float] = radii.tolist()
+        # One sum as the finiteness check: any NaN or inf makes it non-finite.
+        total = sum(radii_l)
+        for (ax, ay, az), (bx, by, bz) in seg_l:
+            total += ax + ay + az + bx + by + bz
+        if not math.isfinite(total):
             raise ValueError("segments_in_base, radii_m: must be finite")
-        r_min = float(radii.min()) if n_c else 0.0
-        if r_min < 0 or not math.isfinite(float(reach.sum())) or (n_c and reach.min() < 0):
+        if n_c and (min(radii_l) < 0 or not math.isfinite(sum(reach_l)) or min(reach_l) < 0):
             raise ValueError("radii_m, reach_m: must be finite and >= 0")
         self.last_candidates = 0
         if not self._objects or n_c == 0:
             return Proximity.empty()
-        axes = seg[:, 1] - seg[:, 0]
-        mids = 0.5 * (seg[:, 0] + seg[:, 1])
-        # Broad phase: an axis-aligned query volume around each capsule grown by its
-        # reach; an ellipsoid's AABB with identity rotation is exactly its radii, and
-        # no obstacle is an ellipsoid, so the callback can tell the query apart.
-        halves = np.maximum(0.5 * np.abs(axes) + (radii + reach)[:, None], 1e-9)
-        axes_l = axes.tolist()
-        radii_l = radii.tolist()
-        reach_l = reach.tolist()
-        comp: list[int] = []
-        obst: list[int] = []
-        p_c: list[FloatArray] = []
-        p_k: list[FloatArray] = []
-        dist: list[float] = []
         collide = self._manager.collide
         record = self._record_candidate
+        candidates = self._candidates
+        index_of_geom = self._index_of_geom
+        request, request_signed = self._request, self._request_signed
+        distance, new_result = fcl.distance, fcl.DistanceResult
+        hits: list[Any] = []  # per pair: its (c, k, d) bytes, p_component, p_obstacle
         for c in range(n_c):
-            self._candidates = []
-            collide(self._query_volume(c, halves[c], mids[c]), None, record)
-            candidates = self._candidates
-            self._candidates = []
-            self.last_candidates += len(candidates)
-            if not candidates:
+            (ax, ay, az), (bx, by, bz) = seg_l[c]
+            radius = radii_l[c]
+            reach_c = reach_l[c]
+            vol_geom, vol_obj, halves, mid = self._query_volume(c)
+            qw, qx, qy, qz, length = _capsule_pose(
+                ax, ay, az, bx, by, bz, radius + reach_c, halves, mid
+            )
+            vol_geom.radii = halves
+            vol_geom.computeLocalAABB()
+            vol_obj.setTranslation(mid)  # also recomputes the world AABB from the new radii
+            candidates.clear()
+            collide(vol_obj, None, record)
+            n_cand = len(candidates)
+            self.last_candidates += n_cand
+            if not n_cand:
                 continue
             # Posed only when needed: far components cost one broad-phase call.
-            ux, uy, uz = axes_l[c]
-            length = math.sqrt(ux * ux + uy * uy + uz * uz)
-            geom_c, obj_c = self._component(c, radii_l[c], length)
-            obj_c.setQuatRotation(segment_quat_wxyz(ux, uy, uz))
-            obj_c.setTranslation(mids[c])
-            found: list[tuple[int, FloatArray, FloatArray, float]] = []
-            reach_c = reach_l[c]
+            geom_c, obj_c = self._component(c, radius, length)
+            obj_c.setQuatRotation((qw, qx, qy, qz))
+            obj_c.setTranslation(mid)
+            n_signed = 0
             for cand in candidates:
-                hit = self._narrow_phase(obj_c, geom_c, cand)
-                if hit[3] < reach_c:
-                    found.append(hit)
-            if len(found) > 1:
-                found.sort(key=lambda f: f[0])
-            for k, pc, pk, d in found:
-                comp.append(c)
-                obst.append(k)
-                p_c.append(pc)
-                p_k.append(pk)
-                dist.append(d)
-        if not comp:
+                # First without signed distance: python-fcl 0.7 then uses FCL's
+                # closed-form sphere/capsule routines, exact to 1e-16 m, while the
+                # signed path runs GJK and is off by up to ~3e-4 m on those shapes
+                # (measured; boxes, cylinders and convex meshes give identical
+                # results either way). Only when the shapes touch or overlap (FCL
+                # returns -1 or a negative value) is the signed query needed for the
+                # penetration depth and the deepest points.
+                # A fresh result each time: fcl.distance keeps a result's old
+                # minimum, so a reused result would report a stale pair.
+                result = new_result()
+                d = distance(obj_c, cand, request, result)
+                if d <= CONTACT_EPS_M:
+                    result = new_result()
+                    d = distance(obj_c, cand, request_signed, result)
+                    n_signed += 1
+                if d < reach_c:
+                    # Which side is the obstacle: python-fcl reports the geometries
+                    # back; a geometry identity is the only handle the broad-phase
+                    # copies keep.
+                    k = index_of_geom[id(result.o2 if result.o1 is geom_c else result.o1)]
+                    hits.append(_pack_hit_head(c, k, d))
+                    # p_component, p_obstacle: new float64 (3,) arrays, joined as bytes.
+                    hits.extend(result.nearest_points)
+            candidates.clear()
+            self.narrow_phase_calls += n_cand + n_signed
+        n_hits = len(hits) // 3
+        if not n_hits:
             return Proximity.empty()
-        comp_arr = np.array(comp, dtype=np.int64)
-        obst_arr = np.array(obst, dtype=np.int64)
-        pc_arr = np.array(p_c, dtype=np.float64)
-        pk_arr = np.array(p_k, dtype=np.float64)
-        d_arr = np.array(dist, dtype=np.float64)
-        sep = pc_arr - pk_arr
-        sep_norm = np.sqrt(np.einsum("ij,ij->i", sep, sep))
-        # Separated: s/|s|; penetrating: -s/|s| (see contact_normal); vectorised for
-        # the common case, the rare touching pairs go through contact_normal.
-        scale = np.where(d_arr > 0, 1.0, -1.0) / np.maximum(sep_norm, CONTACT_EPS_M)
-        normal = sep * scale[:, None]
-        irregular = np.flatnonzero((sep_norm <= CONTACT_EPS_M) | (np.abs(d_arr) <= CONTACT_EPS_M))
-        for i in irregular.tolist():
-            c = int(comp_arr[i])
-            normal[i] = contact_normal(
-                pc_arr[i],
-                pk_arr[i],
-                float(d_arr[i]),
-                seg[c, 0],
-                seg[c, 1],
-                self._centres[int(obst_arr[i])],
-            )
-        return Proximity(
-            component=comp_arr,
-            obstacle=obst_arr,
-            p_component=pc_arr,
-            p_obstacle=pk_arr,
-            signed_distance_m=d_arr,
-            separation=sep,
+        # One allocation per kind; the Proximity arrays are C-contiguous views of them.
+        # (numpy's default dtype is float64: the keyword alone costs ~0.1 us a call.)
+        points = np.empty((4, n_hits, 3))
+        dist = np.empty(n_hits)
+        index = np.empty((3, n_hits), dtype=np.int64)
+        n_irregular = _pairs_from_hits(np.frombuffer(b"".join(hits)), points, dist, index)
+        p_comp, p_obst, normal = points[0], points[1], points[3]
+        if n_irregular:
+            # The rare touching pairs: the capsule's own geometry gives the normal.
+            for i in index[2, :n_irregular].tolist():
+                c = int(index[0, i])
+                normal[i] = contact_normal(
+                    p_comp[i],
+                    p_obst[i],
+                    float(dist[i]),
+                    seg[c, 0],
+                    seg[c, 1],
+                    self._centres[int(index[1, i])],
+                )
+        return Proximity._of(
+            component=index[0],
+            obstacle=index[1],
+            p_component=p_comp,
+            p_obstacle=p_obst,
+            signed_distance_m=dist,
+            separation=points[2],
             normal=normal,
         )
 

@@ -368,6 +368,139 @@ def test_empty_scene_and_bad_query_input() -> None:
         world.query(np.zeros((3, 2, 3)), np.full(3, 0.01), -1.0)
 
 
+def test_bad_query_input_is_rejected_and_leaves_state_unchanged() -> None:
+    world = one_obstacle_world(Sphere(0.1))
+    seg = np.array([[[0.0, 0.0, 0.3], [0.1, 0.0, 0.3]], [[0.0, 0.0, 0.5], [0.1, 0.0, 0.5]]])
+    radii = np.array([0.01, 0.01])
+    world.query(seg, radii, 0.3)
+    before = (world.narrow_phase_calls, world.last_candidates)
+    assert before == (1, 1)
+    nan_seg = seg.copy()
+    nan_seg[1, 0, 2] = np.nan
+    inf_seg = seg.copy()
+    inf_seg[0, 1, 0] = -np.inf
+    bad: list[tuple[Any, Any, Any, str]] = [
+        (nan_seg, radii, 0.3, "segments_in_base, radii_m: must be finite"),
+        (inf_seg, radii, 0.3, "segments_in_base, radii_m: must be finite"),
+        (seg, np.array([0.01, np.nan]), 0.3, "segments_in_base, radii_m: must be finite"),
+        (seg, np.array([0.01, -0.01]), 0.3, "radii_m, reach_m: must be finite and >= 0"),
+        (seg, radii, math.inf, "radii_m, reach_m: must be finite and >= 0"),
+        (seg, radii, np.array([0.1, np.nan]), "radii_m, reach_m: must be finite and >= 0"),
+        (seg, radii, np.array([0.1, -0.1]), "radii_m, reach_m: must be finite and >= 0"),
+        (seg, radii, -0.0 - 1e-9, "radii_m, reach_m: must be finite and >= 0"),
+        (seg[:, :1], radii, 0.3, r"segments_in_base: must have shape \(C, 2, 3\), got \(2, 1, 3\)"),
+        (seg, radii[:1], 0.3, r"radii_m: must have shape \(2,\), got \(1,\)"),
+        (seg, radii, np.array([0.1, 0.2, 0.3]), "broadcast"),
+    ]
+    for s, r, reach, message in bad:
+        with pytest.raises(ValueError, match=message):
+            world.query(s, r, reach)
+        assert (world.narrow_phase_calls, world.last_candidates) == before
+    # Plain lists and a 0-d array are accepted like arrays and floats.
+    a = world.query(seg.tolist(), radii.tolist(), np.array(0.3))
+    b = world.query(seg, radii, 0.3)
+    assert a.component.tolist() == b.component.tolist() == [0]
+    np.testing.assert_array_equal(a.normal, b.normal)
+
+
+def test_query_arrays_are_contiguous_typed_and_independent() -> None:
+    world = CollisionWorld(random_scene(200, seed=11, extent_m=1.0))
+    seg = np.array([[[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0]], [[0.0, -0.2, 0.1], [0.0, 0.2, 0.1]]])
+    prox = world.query(seg, np.array([0.02, 0.01]), 0.1)
+    assert len(prox) > 3
+    fields = (
+        prox.component,
+        prox.obstacle,
+        prox.p_component,
+        prox.p_obstacle,
+        prox.signed_distance_m,
+        prox.separation,
+        prox.normal,
+    )
+    for a, dtype, ndim in zip(
+        fields, ["i8", "i8"] + ["f8"] * 5, (1, 1, 2, 2, 1, 2, 2), strict=True
+    ):
+        assert a.dtype == np.dtype(dtype) and a.ndim == ndim and a.shape[0] == len(prox)
+        assert a.flags.c_contiguous and a.flags.writeable
+    # Writing into one array leaves the others alone (they may share a buffer).
+    copies = [a.copy() for a in fields]
+    prox.separation[:] = 7.0
+    prox.component[:] = -1
+    for a, c in zip(fields, copies, strict=True):
+        if a is not prox.separation and a is not prox.component:
+            np.testing.assert_array_equal(a, c)
+    empty = Proximity.empty()
+    assert [a.shape for a in (empty.component, empty.p_component, empty.signed_distance_m)] == [
+        (0,),
+        (0, 3),
+        (0,),
+    ]
+    assert empty.component.dtype == np.int64 and empty.normal.dtype == np.float64
+
+
+def test_query_postprocessing_matches_the_numpy_formulas_bit_for_bit() -> None:
+    # The compiled post-processing replaced vectorised numpy; this pins it to the
+    # numpy expressions (separation, |s| by einsum, signed scale), including the
+    # penetrating pairs, to the last bit.
+    world = CollisionWorld(random_scene(200, seed=11, extent_m=1.0))
+    rng = np.random.default_rng(5)
+    n_pairs = n_neg = 0
+    for _ in range(20):
+        seg = rng.uniform(-0.5, 0.5, size=(3, 2, 3))
+        prox = world.query(seg, rng.uniform(0.0, 0.05, size=3), 0.15)
+        sep = prox.p_component - prox.p_obstacle
+        np.testing.assert_array_equal(prox.separation, sep)
+        norm = np.sqrt(np.einsum("ij,ij->i", sep, sep))
+        d = prox.signed_distance_m
+        scale = np.where(d > 0, 1.0, -1.0) / np.maximum(norm, 1e-6)
+        regular = (norm > 1e-6) & (np.abs(d) > 1e-6)
+        np.testing.assert_array_equal(prox.normal[regular], (sep * scale[:, None])[regular])
+        n_pairs += len(prox)
+        n_neg += int((d < 0).sum())
+    assert n_pairs > 50 and n_neg > 3
+
+
+def test_compiled_query_kernels_equal_their_python_reference() -> None:
+    from core import geometry as g
+
+    rng = np.random.default_rng(2)
+    for u in [*rng.normal(size=(200, 3)).tolist(), [0.0, 0.0, 0.0], [1e-13, 0, 0], [0, 0, -2]]:
+        assert g._segment_frame(*u) == g._segment_frame_py(*u)
+        ends = rng.uniform(-1, 1, size=6).tolist()
+        h1, m1, h2, m2 = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+        assert g._capsule_pose(*ends, 0.07, h1, m1) == g._capsule_pose_py(*ends, 0.07, h2, m2)
+        np.testing.assert_array_equal(h1, h2)
+        np.testing.assert_array_equal(m1, m2)
+        ax, ay, az, bx, by, bz = ends
+        np.testing.assert_array_equal(m1, 0.5 * (np.array(ends[:3]) + np.array(ends[3:])))
+        u3 = (bx - ax, by - ay, bz - az)
+        assert g._capsule_pose_py(*ends, 0.07, h2, m2)[:4] == g.segment_quat_wxyz(*u3)
+    # Hits out of order, with touching and penetrating rows.
+    n = 12
+    rows = rng.normal(size=(n, 9))
+    rows[:, 0] = rng.integers(0, 3, size=n)
+    rows[:, 1] = rng.permutation(n)
+    rows[3, 2], rows[5, 2] = 0.0, -0.004
+    rows[7, 6:9] = rows[7, 3:6]  # zero separation
+    hits = rows.ravel().copy()
+    out = [(np.empty((4, n, 3)), np.empty(n), np.empty((3, n), dtype=np.int64)) for _ in range(2)]
+    n_irr = [g._pairs_from_hits(hits, *out[0]), g._pairs_from_hits_py(hits, *out[1])]
+    assert n_irr == [2, 2]
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    np.testing.assert_array_equal(out[0][2][:2], out[1][2][:2])
+    np.testing.assert_array_equal(out[0][2][2, :2], out[1][2][2, :2])
+    points, dist, index = out[0]
+    order = np.lexsort((rows[:, 1], rows[:, 0]))
+    np.testing.assert_array_equal(index[0], rows[order, 0].astype(np.int64))
+    np.testing.assert_array_equal(index[1], rows[order, 1].astype(np.int64))
+    np.testing.assert_array_equal(dist, rows[order, 2])
+    np.testing.assert_array_equal(points[2], rows[order, 3:6] - rows[order, 6:9])
+    assert sorted(index[2, :2].tolist()) == sorted(
+        int(np.flatnonzero(order == r)[0]) for r in (3, 7)
+    )
+
+
 # --------------------------------------------------------------------------- meshes
 
 
