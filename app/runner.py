@@ -19,12 +19,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from core.kinematics import forward
-from core.step import Controller, ControlState, SpreadSource, StepResult
+from core.step import Controller, ControlState, ProximityCache, SpreadSource, StepResult
 from drivers.base import ArmDevice, ArmReading, HapticDevice, HapticReading, LinkState
+from drivers.operator_model import OperatorModel
 from drivers.sim_falcon import SimFalcon
 
 FloatArray = np.ndarray
@@ -213,7 +215,30 @@ class HeadlessRunner:
         arm_ticks = 0
         stopped = False
         tick = self.tick
+        # Between arm services, ticks run in one compiled call when an operator model
+        # holds the grip (after the first exchange has set the Falcon's time base).
+        compiled = isinstance(falcon.hand, OperatorModel)
+        python_tick = True
         while tick < end_tick:
+            if compiled and not python_tick and tick % every != 0:
+                n = min(end_tick, (tick // every + 1) * every) - tick
+                ticks = _CompiledTicks(ctrl, falcon, source, dt)
+                f, _, centres, velocity, cache, c_rec, c_code, c_pf, c_pi, c_q, gap = ticks.run(
+                    tick, n, f, float(hint_q[0]), centres, velocity, cache
+                )
+                if c_rec is not None:
+                    rec, code, pf, pi, queried = c_rec, c_code, c_pf, c_pi, c_q
+                    hint_q = rec[3:6]
+                tick += ticks.completed
+                if gap:
+                    python_tick = True
+                    continue
+                t = (tick - 1) * dt
+                if stop is not None and tick % every == 0 and stop(t):
+                    stopped = True
+                    break
+                continue
+            python_tick = False
             t = tick * dt
             # Ticks only move forward, so the exchange's time checks hold by construction.
             position = exchange(f, t)  # type: ignore[arg-type]
@@ -259,3 +284,104 @@ class HeadlessRunner:
             wall_time_s=time.perf_counter() - wall0,
             stopped_early=stopped,
         )
+
+
+class _CompiledTicks:
+    """One run of :func:`app.headless_kernel.run_ticks`, with the Python side of its exits.
+
+    Finishes the ticks the kernel hands back (a re-query or Python-side spreads:
+    :meth:`Controller.finish_record`; a refill of the operator's blocks:
+    :meth:`OperatorModel.resume`), gives the Falcon back its state, and stops at a
+    gap in the step grid (that tick is then run by the Python path).
+    """
+
+    def __init__(self, ctrl: Controller, falcon: SimFalcon, source: SpreadSource, dt_s: float):
+        self.ctrl, self.falcon, self.source, self.dt_s = ctrl, falcon, source, dt_s
+        self.completed = 0
+
+    def run(
+        self,
+        tick0: int,
+        n: int,
+        f: tuple[float, ...],
+        hint: float,
+        centres: FloatArray | None,
+        velocity: FloatArray,
+        cache: ProximityCache | None,
+    ) -> tuple[Any, ...]:
+        from app import headless_kernel as hk
+
+        ctrl, falcon, dt = self.ctrl, self.falcon, self.dt_s
+        assert centres is not None and cache is not None  # a Python tick ran before
+        op, t0, substep, done, max_steps, latched = falcon.loop_state()
+        constants = ctrl._constants(self.source)
+        io_f = np.array([*latched, *f], dtype=np.float64)
+        io_i = np.zeros(hk.IO_I_SIZE, dtype=np.int64)
+        io_i[hk.I_DONE] = done
+        pos = np.empty(3)
+        rec: FloatArray | None = None
+        code, queried, gap = 0, False, False
+        pf: Any = None
+        pi: Any = None
+        j0, skip = 0, False
+        while j0 < n:
+            st, ist, tab, n_int, h = op.kernel_state()
+            why, j, hint, last, pf_k, pi_k, c_in, v_in = hk.run_ticks(
+                n - j0, tick0 + j0, dt, skip, t0, substep, max_steps, falcon.max_force_n,
+                st, ist, tab, n_int, h, io_f, io_i, pos, hint, centres, velocity,
+                cache.segments_in_base, cache._pf, cache._pi, *constants,
+            )  # fmt: skip
+            skip = False
+            j0 += j
+            if why in (hk.DONE, hk.OPERATOR, hk.GAP):
+                # `last` is the last completed tick's record (empty if none completed);
+                # c_in, v_in the next step's inputs. Read-only, as the step expects.
+                for a in (last, c_in, v_in):
+                    a.flags.writeable = False
+                if last.size:
+                    pf_k.flags.writeable = False
+                    pi_k.flags.writeable = False
+                    rec, pf, pi, queried = last, pf_k, pi_k, False
+                    code = int(io_i[hk.I_CODE])
+                centres, velocity = c_in, v_in
+            if why == hk.DONE:
+                break
+            if why == hk.GAP:
+                gap = True
+                break
+            if why == hk.OPERATOR:
+                latched_now = (float(io_f[0]), float(io_f[1]), float(io_f[2]))
+                k, n_total = int(io_i[hk.I_K]), int(io_i[hk.I_N_TOTAL])
+                io_i[hk.I_CLIPS] += op.resume(k, n_total, latched_now, pos)
+                target = int(io_i[hk.I_TARGET])
+                if target > io_i[hk.I_DONE]:
+                    io_i[hk.I_DONE] = target
+                skip = True  # the stopping tick's advance is complete: latch and step
+                continue
+            # REQUERY or SPREADS: finish the tick's step in Python.
+            for a in (c_in, v_in):
+                a.flags.writeable = False
+            px, py, pz = pos.tolist()
+            moving = (c_in, v_in, True, dt, last)
+            rec, code, pf, pi, cache, queried = ctrl.finish_record(
+                why, int(io_i[hk.I_CODE]), int(io_i[hk.I_MASK]), pf_k, pi_k, px, py, pz,
+                hint, moving, cache, self.source, constants,
+            )  # fmt: skip
+            io_f[3:6] = rec[91:94]
+            hint = float(rec[3])
+            centres = rec[43:52].reshape(3, 3)
+            velocity = rec[52:61].reshape(3, 3)
+            j0 += 1
+        self.completed = j0
+        if j0 > 0:
+            falcon.commit_loop(
+                int(io_i[hk.I_DONE]),
+                (float(io_f[0]), float(io_f[1]), float(io_f[2])),
+                (tick0 + j0 - 1) * dt,
+                int(io_i[hk.I_CLIPS]),
+                int(io_i[hk.I_NAN]),
+                int(io_i[hk.I_CLAMPED]),
+                j0,
+            )
+        f_next = (float(io_f[3]), float(io_f[4]), float(io_f[5]))
+        return f_next, hint, centres, velocity, cache, rec, code, pf, pi, queried, gap

@@ -1216,21 +1216,52 @@ class Controller:
             0, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, cache is not None, *moving,
             *constants,
         )  # fmt: skip
+        return self.finish_record(
+            status, int(code), mask, pf, pi, px, py, pz, hint_yaw_rad, moving, cache, source,
+            constants,
+        )  # fmt: skip
+
+    def finish_record(
+        self,
+        status: int,
+        code: int,
+        mask: int,
+        pf: FloatArray,
+        pi: IntArray,
+        px: float,
+        py: float,
+        pz: float,
+        hint_yaw_rad: float,
+        moving: tuple[Any, ...],
+        cache: ProximityCache | None,
+        source: SpreadSource,
+        constants: tuple[Any, ...],
+    ) -> tuple[FloatArray, int, FloatArray, IntArray, ProximityCache, bool]:
+        """The rest of :meth:`step_record` after the kernel's phase 0 returned ``status``.
+
+        Phase 0 may have been run by another compiled loop (app.headless_kernel) with
+        the same arguments; ``moving`` is (centres, velocity, has_prev, dt_s, record).
+        """
+        rec = moving[4]
         queried = status == 1
         if queried:
             seg = rec[_O_SEG : _O_SEG + 18].reshape(3, 2, 3)
             cache = self.requery(cache, seg, mask, constants[0])
-            seg_old, cpf, cpi = cache.segments_in_base, cache._pf, cache._pi
             status, _, _, pf, pi = _step(
-                1, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, True, *moving, *constants
-            )
+                1, px, py, pz, True, hint_yaw_rad, cache.segments_in_base, cache._pf,
+                cache._pi, True, *moving, *constants,
+            )  # fmt: skip
         if status == 2:
             spread = source.spreads(
                 rec[_O_DIST : _O_DIST + 9].reshape(3, 3),
                 np.abs(rec[_O_VEL : _O_VEL + 9].reshape(3, 3)),
             )
             rec[_O_SPREAD : _O_SPREAD + 9] = np.asarray(spread, dtype=np.float64).reshape(-1)
-            _step(2, px, py, pz, True, hint_yaw_rad, seg_old, cpf, cpi, True, *moving, *constants)
+            assert cache is not None
+            _step(
+                2, px, py, pz, True, hint_yaw_rad, cache.segments_in_base, cache._pf, cache._pi,
+                True, *moving, *constants,
+            )  # fmt: skip
         # Read-only: the record is handed out (and fed back in: numba compiles read-only
         # and writable arrays separately, and the warm-up compiled read-only).
         rec.flags.writeable = False

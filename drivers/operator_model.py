@@ -40,6 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 from drivers import operator_kernels as _k
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 # The hand is integrated in steps no longer than this, whatever dt_s the caller uses:
 # semi-implicit Euler on the default hand (omega_n ~ 32 rad/s) is accurate at 1 ms.
@@ -803,6 +804,34 @@ class OperatorModel:
             clips += self._resume(k, n_total, n_int, h, f, clip, out)
         return int(clips)
 
+    def show_tip(self, tip: Vec3) -> None:
+        """The tip the person sees from now on (validated floats, device frame, metres).
+
+        What :meth:`step_validated` does with its ``seen_tip_in_device`` before stepping;
+        re-showing the same tuple adds nothing.
+        """
+        self._latest_tip = tip
+        if self._seen_last is not tip:
+            self._see(tip)
+
+    def kernel_state(self) -> tuple[FloatArray, IntArray, FloatArray, int, float]:
+        """(st, ist, tab, internal steps per step, internal step s) for a compiled loop.
+
+        Valid after a :meth:`step_validated` call with the step length the loop uses
+        (the arrays may be replaced by the next Python-side call: fetch them again).
+        The loop calls ``operator_kernels.advance`` on them and, where it stops early,
+        leaves the refill to :meth:`resume`.
+        """
+        return self._st, self._ist, self._tab, self._n_int, self._h
+
+    def resume(self, k: int, n_total: int, force_n: Vec3, out: FloatArray) -> int:
+        """Finish an ``advance`` that stopped at internal step ``k`` (refilling its blocks).
+
+        Returns:
+            Outer steps clipped by the mechanical stop.
+        """
+        return self._resume(k, n_total, self._n_int, self._h, force_n, True, out)
+
     def _resume(
         self, k: int, n_total: int, n_int: int, h: float, f: Vec3, clip: bool, out: FloatArray
     ) -> int:
@@ -881,9 +910,7 @@ class OperatorModel:
         if n_steps > 0:
             n_total = n_steps * n_int
             if seen_tip_in_device is not None:
-                self._latest_tip = seen_tip_in_device
-                if self._seen_last is not seen_tip_in_device:
-                    self._see(seen_tip_in_device)
+                self.show_tip(seen_tip_in_device)
         else:
             n_total = 0
         if h != self._decay_h:

@@ -397,6 +397,53 @@ class SimFalcon:
             position = self.position_in_device
         return position
 
+    def loop_state(
+        self,
+    ) -> tuple[OperatorModel, float, float, int, int, tuple[float, float, float]]:
+        """What a compiled loop needs to run this Falcon's exchanges itself.
+
+        Valid after one :meth:`exchange` with the operator model attached: (the
+        operator, the time base t0 s, the internal step s, steps done, the longest gap
+        in steps, the latched force N). The loop advances the operator on the same
+        grid, latches forces as :meth:`exchange_floats` does, and hands the result
+        back with :meth:`commit_loop`.
+
+        Raises:
+            SimFalconError: no operator model holds the grip, or no exchange yet.
+        """
+        op, t0 = self._operator, self._t0_s
+        if op is None or t0 is None:
+            raise SimFalconError("loop_state: needs an operator model and one exchange first")
+        # No steps: loads the stop's box and the step length into the model (what its
+        # first stepping exchange would do first) and changes nothing else.
+        op.step_validated(0, self.substep_s, self._force_n, None, self._lo_t, self._hi_t)
+        if self._tip_in_device is not None:
+            op.show_tip(self._tip_in_device)
+        return op, t0, self.substep_s, self._steps_done, self._max_steps, self._force_n
+
+    def commit_loop(
+        self,
+        steps_done: int,
+        force_n: tuple[float, float, float],
+        now_s: float,
+        clips: int,
+        nan_forces: int,
+        clamped_forces: int,
+        exchanges: int,
+    ) -> None:
+        """Take back the state after ``exchanges`` exchanges run by a compiled loop."""
+        last = self._last_now_s
+        if exchanges > 0 and last is not None and now_s > last:
+            rates, rate = self.info.rates_hz, exchanges / (now_s - last)
+            old = rates.get("exchange")
+            rates["exchange"] = rate if old is None else old + 0.05 * (rate - old)
+        self._steps_done = steps_done
+        self._force_n = force_n
+        self._last_now_s = now_s
+        self.clip_count += clips
+        self.nan_force_count += nan_forces
+        self.clamped_force_count += clamped_forces
+
     # --- simulation -----------------------------------------------------------
 
     def attach_operator(self, hand: Hand | None) -> None:

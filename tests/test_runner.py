@@ -45,9 +45,19 @@ def _trace(lean: bool, method: str) -> tuple[list[np.ndarray], np.ndarray, np.nd
     asm = assemble(Settings())
     falcon, arm = sim_devices(asm)
     falcon.attach_operator(operator_for(asm, 3))
+    source = asm.source("dynamic" if method == "override" else method)
+    if method == "override":  # a per-component rule base: spreads from Python mid-step
+        from core.fuzzy import RuleBase
+        from core.step import FuzzySpread
+
+        assert isinstance(source, FuzzySpread)
+        d = source.systems.default.rule_base.to_dict()
+        d["spread"]["terms"]["high"]["mean"] = 0.03
+        systems = source.systems.with_override("gripper", "x", RuleBase.from_dict(d))
+        source = FuzzySpread(systems, source.component_names)
     runner = HeadlessRunner(
         asm.controller.with_config(asm.settings.step),  # own cache and world history
-        asm.source(method),
+        source,
         falcon,
         arm,
         show_tip=falcon.observe_tip,
@@ -70,9 +80,11 @@ def _trace(lean: bool, method: str) -> tuple[list[np.ndarray], np.ndarray, np.nd
 
 
 def test_lean_headless_loop_gives_the_generic_loops_floats() -> None:
-    # With no per-tick hook the runner skips building per-tick records; nothing else may
-    # change: the same arm readings, forces and final record, bit for bit.
-    for method in ("dynamic", "static"):
+    # With no per-tick hook the runner skips building per-tick records and runs the ticks
+    # between arm services in one compiled call (exits for re-queries, Python-side
+    # spreads and the operator's block refills); nothing else may change: the same arm
+    # readings, forces and final record, bit for bit.
+    for method in ("dynamic", "static", "override"):
         a, fa, ra = _trace(True, method)
         b, fb, rb = _trace(False, method)
         assert len(a) == len(b) > 100
