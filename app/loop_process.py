@@ -714,6 +714,11 @@ def _snapshot(e: Engine) -> dict[str, Any]:
     }
 
 
+#: Housekeeping (a snapshot, a command) starts only with at least this much time left
+#: before the next tick's deadline, seconds: a snapshot costs ~0.1 ms, more under load.
+HOUSEKEEPING_S = 4e-4
+
+
 def _raise_priority(nice: int, realtime: int = 0) -> str:
     """Ask the OS to favour the loop over the server, browsers and viser; '' when done.
 
@@ -726,7 +731,9 @@ def _raise_priority(nice: int, realtime: int = 0) -> str:
     notes = []
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(realtime))
+            # Reset on fork: a child of the loop (none today) must not inherit it.
+            policy = os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0)
+            os.sched_setscheduler(0, policy, os.sched_param(realtime))
         except (OSError, ValueError) as exc:
             reason = exc.strerror if isinstance(exc, OSError) else str(exc)
             notes.append(f"loop real-time priority refused ({reason}); using nice")
@@ -767,15 +774,23 @@ def _child_main(
     scheduler = TickScheduler(WallClock(spin_s), 1.0 / engine.hz)
     ticks = itertools.count()
     status = engine.status
+    snapshot_due = False
+    waited = 0
 
-    def between() -> None:
+    def between(slack_s: float) -> None:
         # Runs after each tick, in the slack before the next deadline (never inside a
-        # step): publish the state, then apply commands.
-        n = next(ticks)
-        # A change of status is published at once, not at the next snapshot slot.
-        if n % snap_every == 0 or engine.status != status:
+        # step): publish the state, or apply one command. Either waits for a tick with
+        # room for it (HOUSEKEEPING_S) rather than make the next tick late; a change
+        # of status is published at once.
+        # (A loop with no such room for a whole snapshot period does it anyway.)
+        nonlocal snapshot_due, waited
+        snapshot_due = snapshot_due or next(ticks) % snap_every == 0
+        room = slack_s > HOUSEKEEPING_S or waited >= snap_every
+        waited = 0 if room else waited + 1
+        if engine.status != status or (snapshot_due and room):
             events.send(("snapshot", engine.snapshot()))
-        while commands.poll(0):
+            snapshot_due = False
+        elif room and commands.poll(0):  # one command per tick
             cid, kind, payload = commands.recv()
             try:
                 result = engine.apply(kind, payload)

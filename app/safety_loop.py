@@ -129,13 +129,14 @@ class TickScheduler:
         self.deadline_s = clock.now()
         self._prev_s: float | None = None
 
-    def run_tick(self, target: TickTarget, between: Callable[[], None] | None = None) -> None:
+    def run_tick(self, target: TickTarget, between: Callable[[float], None] | None = None) -> None:
         """Run one tick, then ``between`` (housekeeping), then wait for the next deadline.
 
         The target learns each tick's work time and how late it started after its
         deadline (its lateness: the loop's jitter). Housekeeping runs in the slack
         before the next deadline, so that its cost delays no tick (done after the
-        wait, it would make the next tick late by as much).
+        wait, it would make the next tick late by as much); it is given that slack,
+        in seconds, to decide what fits.
         """
         start = self.clock.now()
         late = max(0.0, start - self.deadline_s)
@@ -144,7 +145,7 @@ class TickScheduler:
         end = self.clock.now()
         target.after_tick(start, end - start, late)
         if between is not None:
-            between()
+            between(self.deadline_s + self.period_s - self.clock.now())
         self._prev_s = start
         self.deadline_s += self.period_s
         slack = self.deadline_s - self.clock.now()

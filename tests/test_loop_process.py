@@ -329,7 +329,8 @@ def test_loop_priority_is_real_time_when_allowed_else_says_why() -> None:
     code = (
         "import os; from app.loop_process import _raise_priority; "
         "note = _raise_priority(-5, 7); "
-        "print(os.sched_getscheduler(0) == os.SCHED_FIFO, repr(note))"
+        "policy = os.sched_getscheduler(0) & ~getattr(os, 'SCHED_RESET_ON_FORK', 0); "
+        "print(policy == os.SCHED_FIFO, repr(note))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
