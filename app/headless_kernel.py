@@ -52,6 +52,8 @@ def _run_ticks_py(
     tab: FloatArray,
     n_int: int,
     h: float,
+    k_first: int,
+    clip: bool,
     io_f: FloatArray,
     io_i: IntArray,
     pos: FloatArray,
@@ -83,6 +85,9 @@ def _run_ticks_py(
 ) -> tuple[int, int, float, FloatArray, FloatArray, IntArray, FloatArray, FloatArray]:
     """Ticks ``tick0 .. tick0 + n_ticks - 1`` (see the module docstring).
 
+    ``k_first`` must be 0 and ``clip`` True (the Falcon's advance: from the first
+    internal step, with the mechanical stop).
+
     Returns:
         (why, ticks completed, the yaw hint for the next step, the last record, its
         pairs (P, 13) and (P, 2), the centres and velocities the stopping tick's step
@@ -105,9 +110,11 @@ def _run_ticks_py(
                 io_i[I_DONE] = done
                 return GAP, j, hint, rec, pf, pi, centres, velocity
             n_total = n * n_int if n > 0 else 0
+            # k_first (0) and clip (True) come in as arguments: written here as literals,
+            # numba would compile a second variant of `advance` for literal types.
             k, clips = advance(
-                st, ist, tab, io_f[F_LATCHED], io_f[F_LATCHED + 1], io_f[F_LATCHED + 2], h, 0,
-                n_total, n_int, True, pos,
+                st, ist, tab, io_f[F_LATCHED], io_f[F_LATCHED + 1], io_f[F_LATCHED + 2], h,
+                k_first, n_total, n_int, clip, pos,
             )  # fmt: skip
             io_i[I_CLIPS] += clips
             if k < n_total:
