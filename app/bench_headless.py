@@ -33,8 +33,8 @@ def section_headless(opts: Any) -> dict[str, Any]:
         out[method] = {
             "real_time_factor": round(statistics.median(x), 2),
             "tick_us": round(1000.0 / statistics.median(x), 1),
-            "sim_s": round(sum(r.sim_time_s for r in rows), 2),
-            "wall_s": round(sum(r.wall_time_s for r in rows), 2),
+            "sim_s": round(sum(r.sim_time_s for r in rows), 3),
+            "wall_s": round(sum(r.wall_time_s for r in rows), 4),
         }
     out["real_time_factor"] = round(statistics.median(factors), 2)
     out["tick_us"] = round(1000.0 / statistics.median(factors), 1)

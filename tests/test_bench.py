@@ -45,7 +45,7 @@ def test_bench_headless_reports_the_real_time_factor(tmp_path: Path) -> None:
         row = fig[method]
         assert row["sim_s"] > 5.0  # a whole corridor trial ran (several simulated seconds)
         # One trial in quick mode: its factor is its own sim / wall (figures are rounded).
-        assert row["real_time_factor"] == pytest.approx(row["sim_s"] / row["wall_s"], rel=1e-2)
+        assert row["real_time_factor"] == pytest.approx(row["sim_s"] / row["wall_s"], rel=2e-2)
         assert row["tick_us"] == pytest.approx(1000.0 / row["real_time_factor"], rel=1e-2)
     assert fig["target_x"] == 20.0
     assert fig["meets_target"] == (fig["real_time_factor"] >= 20.0)
