@@ -132,13 +132,11 @@ class HeadlessRunner:
             return self._run_lean(end_tick, on_arm, stop, wall0)
         ctrl, haptic, arm = self.controller, self.haptic, self.arm
         dt, every = self.dt_s, self.arm_every
-        mapping = ctrl.mapping
         arm_ticks = 0
         stopped = False
         q_meas: FloatArray | None = None
         state = self.state
         force = self.force_n
-        show_tip = self.show_tip
         exchange, step = haptic.exchange, ctrl.step
         tick = self.tick
         # Locals instead of attributes in the loop (the hot path of a headless run);
@@ -148,15 +146,8 @@ class HeadlessRunner:
             reading = exchange(force, t)
             arm_tick = tick % every == 0
             if arm_tick:
-                arm_reading = arm.read(t)
+                q_meas = self._service_arm(t, on_arm)
                 arm_ticks += 1
-                if arm_reading.fresh:
-                    q_meas = np.asarray(arm_reading.q_rad, dtype=np.float64)
-                    if show_tip is not None:
-                        tip = forward(ctrl.arm, q_meas).tip_in_base
-                        show_tip(mapping.to_device(tip), t)
-                if on_arm is not None:
-                    on_arm(t, arm_reading)
             result, state = step(state, reading.position_m, dt, self.source, q_meas)
             q_meas = None
             force = result.device_force_n
@@ -180,6 +171,19 @@ class HeadlessRunner:
             stopped_early=stopped,
         )
 
+    def _service_arm(self, t: float, on_arm: ArmHook | None) -> FloatArray | None:
+        """Read the arm at ``t``; show its tip to the operator; the fresh angles or None."""
+        reading = self.arm.read(t)
+        q: FloatArray | None = None
+        if reading.fresh:
+            q = np.asarray(reading.q_rad, dtype=np.float64)
+            if self.show_tip is not None:
+                tip = forward(self.controller.arm, q).tip_in_base
+                self.show_tip(self.controller.mapping.to_device(tip), t)
+        if on_arm is not None:
+            on_arm(t, reading)
+        return q
+
     def _lean_ok(self) -> bool:
         """True when :meth:`_run_lean` may replace the generic loop (same results)."""
         return (
@@ -201,7 +205,6 @@ class HeadlessRunner:
         ctrl, falcon, arm = self.controller, self.haptic, self.arm
         assert isinstance(falcon, SimFalcon)
         dt, every, source = self.dt_s, self.arm_every, self.source
-        mapping, show_tip = ctrl.mapping, self.show_tip
         exchange, step_record = falcon.exchange_floats, ctrl.step_record
         state = self.state
         cache, centres, velocity = state.cache, state.centres_in_base, state.velocity_mps
@@ -249,15 +252,10 @@ class HeadlessRunner:
                     result = StepResult(rec, code, pf, pi, ctrl.arm, queried)  # type: ignore[arg-type]
                     self.last_result = result
                 self.tick = tick
-                arm_reading = arm.read(t)
+                q_fresh = self._service_arm(t, on_arm)
                 arm_ticks += 1
-                if arm_reading.fresh:
-                    q_hint = np.asarray(arm_reading.q_rad, dtype=np.float64)
-                    if show_tip is not None:
-                        tip = forward(ctrl.arm, q_hint).tip_in_base
-                        show_tip(mapping.to_device(tip), t)
-                if on_arm is not None:
-                    on_arm(t, arm_reading)
+                if q_fresh is not None:
+                    q_hint = q_fresh
             px, py, pz = position.tolist()
             rec, code, pf, pi, cache, queried = step_record(
                 px, py, pz, float(q_hint[0]), centres, velocity, dt, cache, source
