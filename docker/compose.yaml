@@ -10,10 +10,13 @@ services:
     environment:
       # Leave unset to have a token generated and printed at start (docker logs).
       FUZZYFORCE_TOKEN: "${FUZZYFORCE_TOKEN:-}"
-    # Lets the control loop take real-time priority (Settings.loop_realtime); without
-    # it the loop runs at normal priority and says so in its state.
-    cap_add:
-      - SYS_NICE
+    # The image runs as an unprivileged user, so capabilities would not reach it; these
+    # limits let that user give the control loop real-time priority (SCHED_FIFO up to
+    # 20, Settings.loop_realtime = 10) and a lower nice value (down to -10). Without
+    # them the loop runs at normal priority and says so in its state.
+    ulimits:
+      rtprio: 20
+      nice: 30
     restart: unless-stopped
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/info', timeout=2)"]
