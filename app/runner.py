@@ -23,8 +23,16 @@ from typing import Any
 
 import numpy as np
 
+from app import headless_kernel as hk
 from core.kinematics import forward
-from core.step import Controller, ControlState, ProximityCache, SpreadSource, StepResult
+from core.step import (
+    Controller,
+    ControlState,
+    ProximityCache,
+    SpreadSource,
+    StepResult,
+    record_views,
+)
 from drivers.base import ArmDevice, ArmReading, HapticDevice, HapticReading, LinkState
 from drivers.operator_model import OperatorModel
 from drivers.sim_falcon import SimFalcon
@@ -163,10 +171,13 @@ class HeadlessRunner:
                 break
         self.state = state
         self.force_n = force
+        return self._summary(arm_ticks, wall0, stopped)
+
+    def _summary(self, arm_ticks: int, wall0: float, stopped: bool) -> RunSummary:
         return RunSummary(
             ticks=self.tick,
             arm_ticks=arm_ticks,
-            sim_time_s=self.tick * dt,
+            sim_time_s=self.tick * self.dt_s,
             wall_time_s=time.perf_counter() - wall0,
             stopped_early=stopped,
         )
@@ -221,17 +232,17 @@ class HeadlessRunner:
         # Between arm services, ticks run in one compiled call when an operator model
         # holds the grip (after the first exchange has set the Falcon's time base).
         compiled = isinstance(falcon.hand, OperatorModel)
+        ticks = _CompiledTicks(ctrl, falcon, source, dt)
         python_tick = True
         while tick < end_tick:
             if compiled and not python_tick and tick % every != 0:
                 n = min(end_tick, (tick // every + 1) * every) - tick
-                ticks = _CompiledTicks(ctrl, falcon, source, dt)
-                f, _, centres, velocity, cache, c_rec, c_code, c_pf, c_pi, c_q, gap = ticks.run(
+                f, centres, velocity, cache, c_rec, c_code, c_pf, c_pi, c_q, gap = ticks.run(
                     tick, n, f, float(hint_q[0]), centres, velocity, cache
                 )
                 if c_rec is not None:
                     rec, code, pf, pi, queried = c_rec, c_code, c_pf, c_pi, c_q
-                    hint_q = rec[3:6]
+                    hint_q = record_views(rec)[0]
                 tick += ticks.completed
                 if gap:
                     python_tick = True
@@ -260,10 +271,8 @@ class HeadlessRunner:
             rec, code, pf, pi, cache, queried = step_record(
                 px, py, pz, float(q_hint[0]), centres, velocity, dt, cache, source
             )
-            centres = rec[43:52].reshape(3, 3)
-            velocity = rec[52:61].reshape(3, 3)
-            hint_q = rec[3:6]
-            f = tuple(rec[91:94].tolist())
+            hint_q, centres, velocity, device_force = record_views(rec)
+            f = tuple(device_force.tolist())
             if arm_tick:
                 arm.set_target(hint_q, t)
             tick += 1
@@ -275,13 +284,7 @@ class HeadlessRunner:
             self.last_result = StepResult(rec, code, pf, pi, ctrl.arm, queried)  # type: ignore[arg-type]
             self.state = ControlState(hint_q, centres, velocity, cache)
             self.force_n = self.last_result.device_force_n
-        return RunSummary(
-            ticks=self.tick,
-            arm_ticks=arm_ticks,
-            sim_time_s=self.tick * dt,
-            wall_time_s=time.perf_counter() - wall0,
-            stopped_early=stopped,
-        )
+        return self._summary(arm_ticks, wall0, stopped)
 
 
 class _CompiledTicks:
@@ -307,8 +310,6 @@ class _CompiledTicks:
         velocity: FloatArray,
         cache: ProximityCache | None,
     ) -> tuple[Any, ...]:
-        from app import headless_kernel as hk
-
         ctrl, falcon, dt = self.ctrl, self.falcon, self.dt_s
         assert centres is not None and cache is not None  # a Python tick ran before
         op, t0, substep, done, max_steps, latched = falcon.loop_state()
@@ -365,10 +366,9 @@ class _CompiledTicks:
                 why, int(io_i[hk.I_CODE]), int(io_i[hk.I_MASK]), pf_k, pi_k, px, py, pz,
                 hint, moving, cache, self.source, constants,
             )  # fmt: skip
-            io_f[3:6] = rec[91:94]
-            hint = float(rec[3])
-            centres = rec[43:52].reshape(3, 3)
-            velocity = rec[52:61].reshape(3, 3)
+            q, centres, velocity, device_force = record_views(rec)
+            io_f[3:6] = device_force
+            hint = float(q[0])
             j0 += 1
         self.completed = j0
         if j0 > 0:
@@ -382,4 +382,4 @@ class _CompiledTicks:
                 j0,
             )
         f_next = (float(io_f[3]), float(io_f[4]), float(io_f[5]))
-        return f_next, hint, centres, velocity, cache, rec, code, pf, pi, queried, gap
+        return f_next, centres, velocity, cache, rec, code, pf, pi, queried, gap

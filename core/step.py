@@ -30,6 +30,7 @@ from core.kinematics import (
     ArmGeometry,
     ArmPose,
     IKResult,
+    _as3,
     _inverse_k,
     _pose_k,
     forward,
@@ -298,15 +299,6 @@ class ProximityCache:
         return self._pf[:, _PF_T]
 
 
-def _as3_floats(p: Any) -> tuple[float, float, float]:
-    """Three floats from a sequence of 3 numbers (ValueError naming ``p_in_device``)."""
-    try:
-        x, y, z = (float(v) for v in p)
-    except (TypeError, ValueError):
-        raise ValueError(f"p_in_device: must be 3 numbers, got {p!r}") from None
-    return x, y, z
-
-
 def _frozen(a: FloatArray) -> FloatArray:
     a.flags.writeable = False
     return a
@@ -479,6 +471,21 @@ class StepResult:
             f"StepResult(device_force_n={self.device_force_n.tolist()}, "
             f"min_distance_m={self.min_distance_m}, queried={self.queried})"
         )
+
+
+def record_views(rec: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The next step's inputs and the device force, as views of a step's packed record.
+
+    Returns:
+        (predicted q (3,) rad, component centres (C, 3) m, velocities (C, 3) m/s,
+        device force (3,) N).
+    """
+    return (
+        rec[_O_IK : _O_IK + 3],
+        rec[_O_CENTRES : _O_CENTRES + 9].reshape(3, 3),
+        rec[_O_VEL : _O_VEL + 9].reshape(3, 3),
+        rec[_O_DEVICE : _O_DEVICE + 3],
+    )
 
 
 def _witness_t(segments_in_base: FloatArray, prox: Proximity) -> FloatArray:
@@ -1151,7 +1158,7 @@ class Controller:
         try:
             px, py, pz = p_in_device.tolist()
         except (AttributeError, TypeError, ValueError):
-            px, py, pz = _as3_floats(p_in_device)
+            px, py, pz = _as3(p_in_device, "p_in_device")
         q_base = state.q_base_rad if q_measured_rad is None else q_measured_rad
         hint = float(q_base[0])
         if not math.isfinite(px + py + pz + hint):
@@ -1163,13 +1170,8 @@ class Controller:
             state.cache, source,
         )  # fmt: skip
         result = StepResult(rec, code, pf, pi, self.arm, queried)
-        next_state = ControlState(
-            q_base_rad=rec[_O_IK : _O_IK + 3],
-            centres_in_base=rec[_O_CENTRES : _O_CENTRES + 9].reshape(3, 3),
-            velocity_mps=rec[_O_VEL : _O_VEL + 9].reshape(3, 3),
-            cache=cache,
-        )
-        return result, next_state
+        q, centres, velocity, _ = record_views(rec)
+        return result, ControlState(q, centres, velocity, cache)
 
     def step_record(
         self,
@@ -1335,10 +1337,5 @@ class Controller:
         pf, pi = _pack_pairs(prox, None)
         result = StepResult(rec, 0 if ik.reachable else 1, pf, pi, self.arm, bool(mask))
         result._ik, result._pose = ik, pose  # the reference's own records
-        next_state = ControlState(
-            q_base_rad=rec[_O_IK : _O_IK + 3],
-            centres_in_base=rec[_O_CENTRES : _O_CENTRES + 9].reshape(3, 3),
-            velocity_mps=rec[_O_VEL : _O_VEL + 9].reshape(3, 3),
-            cache=cache,
-        )
-        return result, next_state
+        q, centres, velocity, _ = record_views(rec)
+        return result, ControlState(q, centres, velocity, cache)

@@ -384,10 +384,7 @@ class SimFalcon:
             else:
                 position = self._advance_to(now)
             if last is not None and now > last:
-                rates, rate = self.info.rates_hz, 1.0 / (now - last)
-                old = rates.get("exchange")
-                # A short moving average so the console shows a steady number.
-                rates["exchange"] = rate if old is None else old + 0.05 * (rate - old)
+                self._note_rate(1.0 / (now - last))
         self._last_now_s = now
         # The force acts from now until the next exchange: clamp it to the device limit.
         # (A non-finite entry makes the norm non-finite too, so one test covers both.)
@@ -434,15 +431,20 @@ class SimFalcon:
         """Take back the state after ``exchanges`` exchanges run by a compiled loop."""
         last = self._last_now_s
         if exchanges > 0 and last is not None and now_s > last:
-            rates, rate = self.info.rates_hz, exchanges / (now_s - last)
-            old = rates.get("exchange")
-            rates["exchange"] = rate if old is None else old + 0.05 * (rate - old)
+            self._note_rate(exchanges / (now_s - last))
         self._steps_done = steps_done
         self._force_n = force_n
         self._last_now_s = now_s
         self.clip_count += clips
         self.nan_force_count += nan_forces
         self.clamped_force_count += clamped_forces
+
+    def _note_rate(self, rate_hz: float) -> None:
+        """Fold an exchange rate into the device info's (a short moving average, so the
+        console shows a steady number)."""
+        rates = self.info.rates_hz
+        old = rates.get("exchange")
+        rates["exchange"] = rate_hz if old is None else old + 0.05 * (rate_hz - old)
 
     # --- simulation -----------------------------------------------------------
 
