@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -105,9 +106,9 @@ class ShaperConfig:
         _check("fade_in_s", self.fade_in_s, self.fade_in_s >= 0.0, ">= 0 s")
 
 
-@dataclass(frozen=True)
-class ShapedForce:
-    """One tick of :meth:`ForceShaper.shape`.
+class ShapedForce(NamedTuple):
+    """One tick of :meth:`ForceShaper.shape` (a named tuple: built every tick, and a
+    frozen dataclass costs ~2.5x as much to build).
 
     Attributes:
         force_n: (3,) force to send, device frame, newtons; always finite.
@@ -315,9 +316,8 @@ class ArmGuardConfig:
         )
 
 
-@dataclass(frozen=True)
-class ArmCommand:
-    """What :meth:`ArmGuard.check` decided.
+class ArmCommand(NamedTuple):
+    """What :meth:`ArmGuard.check` decided (a named tuple, as :class:`ShapedForce`).
 
     Attributes:
         q_rad: (3,) the joint target to send, radians (the previous command when refused).

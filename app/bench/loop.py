@@ -12,22 +12,27 @@ from typing import Any
 
 from app.bench.step import bench_step
 from app.console.loop.process import LoopProcess as ConsoleLoop
+from app.console.loop.process import wait_mode
 from app.console.settings import Settings as ConsoleSettings
 
 
-def bench_loop(duration_s: float = 10.0, spin_us: float | None = None) -> dict[str, Any]:
+def bench_loop(
+    duration_s: float = 10.0, spin_us: float | None = None, wait: str | None = None
+) -> dict[str, Any]:
     """The ``loop`` section: the console's own 1 kHz loop, in its own process, for ``duration_s``.
 
     This is the product loop (:class:`app.console.loop.process.LoopProcess`: the embedded
     default scene, simulated devices, the demo hand, every safety layer), with no
     web server attached; ``fuzzyforce bench --section console`` measures it while a
-    browser-like client and an API hammer run.
+    browser-like client and an API hammer run. ``spin_us`` and ``wait``: the loop's
+    ``loop_spin_us`` and ``loop_wait`` instead of the defaults.
     """
-    settings = (
-        ConsoleSettings(viser=False)
-        if spin_us is None
-        else ConsoleSettings(viser=False, loop_spin_us=spin_us)
-    )
+    overrides: dict[str, Any] = {}
+    if spin_us is not None:
+        overrides["loop_spin_us"] = spin_us
+    if wait is not None:
+        overrides["loop_wait"] = wait
+    settings = ConsoleSettings(viser=False, **overrides)
     proc = ConsoleLoop(settings.loop_options())
     proc.start()
     windows: list[dict[str, Any]] = []
@@ -66,6 +71,8 @@ def bench_loop(duration_s: float = 10.0, spin_us: float | None = None) -> dict[s
         "steady": _steady(steady, start),
         "status": snap["status"],
         "spin_us": settings.loop_spin_us,
+        "wait": wait_mode(settings.loop_options()),
+        "nap_us": settings.loop_nap_us,
         "process": "the console's loop process (spawn), simulated devices, demo hand, no server",
         "whole_run": "jitter_*, late_1ms_pct and step_us_max: every tick of the run (warm-up "
         "included); step_us_p50/p99: the last ~second",

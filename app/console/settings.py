@@ -109,8 +109,15 @@ class Settings(BaseSettings):
         loop_hz: control loop rate, Hz.
         snapshot_hz: how often the loop publishes its state to the server, Hz.
         scene_hz: how often the 3D scene is redrawn from the latest state, Hz.
-        loop_spin_us: the loop sleeps until this long before each deadline, then spins
-            (punctual ticks for some CPU; 0 sleeps all the way), microseconds.
+        loop_wait: how the loop waits between ticks: ``nap`` (sleep ``loop_nap_us``
+            after each tick, then spin to the deadline: the loop keeps one core busy, and
+            its ticks run on warm caches), ``sleep`` (sleep until ``loop_spin_us`` before
+            the deadline, then spin) or ``auto`` (``nap`` with two cores or more, else
+            ``sleep``). See :class:`app.console.loop.watchdogs.WallClock`.
+        loop_nap_us: the nap after each tick in ``nap`` mode, microseconds.
+        loop_spin_us: the part of each wait always spun, microseconds: the tail before
+            the deadline in ``sleep`` mode (0 sleeps all the way), and what a nap never
+            cuts into.
         loop_nice: the loop process's nice value (lower runs first; below 0 needs
             privileges and is skipped, with a note in the state, without them).
         loop_realtime: real-time priority (Linux ``SCHED_FIFO``, 1-99) for the loop
@@ -155,6 +162,8 @@ class Settings(BaseSettings):
     scene_hz: float = Field(default=30.0, gt=0.0, le=120.0)
     loop_nice: int = Field(default=-10, ge=-20, le=19)
     loop_realtime: int = Field(default=10, ge=0, le=99)
+    loop_wait: Literal["auto", "nap", "sleep"] = "auto"
+    loop_nap_us: float = Field(default=100.0, ge=0.0, le=1000.0)
     loop_spin_us: float = Field(default=200.0, ge=0.0, le=1000.0)
     viser: bool = True
     auth: Literal["auto", "on", "off"] = "auto"
@@ -239,5 +248,7 @@ class Settings(BaseSettings):
             "snapshot_hz": self.snapshot_hz,
             "loop_nice": self.loop_nice,
             "loop_realtime": self.loop_realtime,
+            "loop_wait": self.loop_wait,
+            "loop_nap_us": self.loop_nap_us,
             "loop_spin_us": self.loop_spin_us,
         }

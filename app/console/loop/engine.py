@@ -226,6 +226,15 @@ def _arm_period_s(arm: Any) -> float:
     return 1.0 / float(hz)
 
 
+def _quantile(ascending: FloatArray, q: float) -> float:
+    """The q-quantile (0..1) of a sorted, non-empty array: numpy's default (linear) rule."""
+    pos = q * (ascending.shape[0] - 1)
+    lo = math.floor(pos)
+    hi = min(lo + 1, ascending.shape[0] - 1)
+    a, b = float(ascending[lo]), float(ascending[hi])
+    return a + (b - a) * (pos - lo)
+
+
 @dataclass
 class _LoopStats:
     """Timing of the loop, wall clock.
@@ -276,19 +285,26 @@ class _LoopStats:
         if late_us > 1000.0:
             self.late_1ms += 1
 
-    def lateness_us(self, q: float) -> float:
-        """The q-quantile (0..1) of tick lateness over the run, µs (upper bin edge)."""
-        total = int(self.late_hist.sum())
+    def lateness_us(self, q: float, cumulative: NDArray[np.int64] | None = None) -> float:
+        """The q-quantile (0..1) of tick lateness over the run, µs (upper bin edge).
+
+        ``cumulative``: the histogram's running sum, when the caller has it already.
+        """
+        cum = np.cumsum(self.late_hist) if cumulative is None else cumulative
+        total = int(cum[-1])
         if total == 0:
             return 0.0
-        k = int(np.searchsorted(np.cumsum(self.late_hist), q * total))
+        k = int(np.searchsorted(cum, q * total))
         return float((k + 1) * self.LATE_BIN_US)
 
     def summary(self) -> dict[str, float | int]:
+        # This runs in the loop's housekeeping slot (one snapshot per ~17 ticks): one
+        # running sum and one sort per buffer rather than np.percentile's general path.
         n = min(self.count, self.window)
+        cum = np.cumsum(self.late_hist)
         late = {
-            "lateness_us_p50": self.lateness_us(0.50),
-            "lateness_us_p99": self.lateness_us(0.99),
+            "lateness_us_p50": self.lateness_us(0.50, cum),
+            "lateness_us_p99": self.lateness_us(0.99, cum),
             "lateness_us_max": self.late_max_s * 1e6,
             "step_us_max_run": self.step_max_s * 1e6,
             "late_1ms_ticks": self.late_1ms,
@@ -307,19 +323,20 @@ class _LoopStats:
         steps = self.step_s[:n] if self.count < self.window else self.step_s
         ts = self.tick_t_s[:n] if self.count < self.window else self.tick_t_s
         span = float(ts.max() - ts.min())
-        p50, p99 = np.percentile(steps, [50.0, 99.0]) * 1e6
+        steps_sorted = np.sort(steps)
+        p50, p99 = _quantile(steps_sorted, 0.50) * 1e6, _quantile(steps_sorted, 0.99) * 1e6
         if self.late_s is not None:
             late_window = self.late_s[:n] if self.count < self.window else self.late_s
             # Over the last window of ticks (~1 s): what a bench phase samples.
-            l50, l99 = np.percentile(late_window, [50.0, 99.0]) * 1e6
-            late["lateness_us_p50_window"] = float(l50)
-            late["lateness_us_p99_window"] = float(l99)
-            late["lateness_us_max_window"] = float(late_window.max() * 1e6)
+            late_sorted = np.sort(late_window)
+            late["lateness_us_p50_window"] = _quantile(late_sorted, 0.50) * 1e6
+            late["lateness_us_p99_window"] = _quantile(late_sorted, 0.99) * 1e6
+            late["lateness_us_max_window"] = float(late_sorted[-1] * 1e6)
         return {
             "rate_hz": (n - 1) / span if span > 0 else 0.0,
             "step_us_p50": float(p50),
             "step_us_p99": float(p99),
-            "step_us_max": float(steps.max() * 1e6),
+            "step_us_max": float(steps_sorted[-1] * 1e6),
             "deadline_misses": self.deadline_misses,
             "ticks": self.count,
             **late,
@@ -791,13 +808,21 @@ class Engine:
         Recomputed at most every :data:`EXPLAIN_PERIOD_S` of loop time (and at once after
         a rule edit); None before the first step.
         """
-        t_s, version, cached = self._explained
         if self.last is None:
             return None
-        if cached is None or version != self.rules_version or self.t_s - t_s >= EXPLAIN_PERIOD_S:
-            cached = _explain(self.systems, self.names, self.last)
-            self._explained = (self.t_s, self.rules_version, cached)
-        return cached
+        if self.explanation_due():
+            explained = _explain(self.systems, self.names, self.last)
+            self._explained = (self.t_s, self.rules_version, explained)
+        return self._explained[2]
+
+    def explanation_due(self) -> bool:
+        """True when :meth:`explanation` would recompute (a step exists and the cached one
+        is older than :data:`EXPLAIN_PERIOD_S` or predates the rule base): the loop
+        process then gives the recomputation a housekeeping slot of its own."""
+        t_s, version, cached = self._explained
+        return self.last is not None and (
+            cached is None or version != self.rules_version or self.t_s - t_s >= EXPLAIN_PERIOD_S
+        )
 
 
 def _explain(systems: SpreadSystems, names: tuple[str, ...], result: Any) -> dict[str, Any]:

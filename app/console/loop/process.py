@@ -208,8 +208,7 @@ def _run(
     }
     events.send(("ready", ready))
     snap_every = max(1, round(engine.hz / float(options.get("snapshot_hz", 60.0))))
-    spin_s = float(options.get("loop_spin_us", 200.0)) * 1e-6
-    scheduler = TickScheduler(WallClock(spin_s), 1.0 / engine.hz)
+    scheduler = TickScheduler(wait_clock(options), 1.0 / engine.hz)
     ticks = itertools.count()
     status = engine.status
     # A recording's tap (one row per tick into a preallocated shared ring), when asked.
@@ -238,7 +237,12 @@ def _run(
         # between a snapshot and a command, so that commands (a reset, an e-stop) still
         # get through.
         commands_turn = forced and command_starved and commands.poll(0)
-        if engine.status != status or (snapshot_due and room and not commands_turn):
+        changed = engine.status != status
+        if not changed and snapshot_due and room and not forced and engine.explanation_due():
+            # The fuzzy explanation (~0.2 ms) gets a slot of its own, the snapshot the
+            # next one: no single slot holds both (a change of status does not wait).
+            engine.explanation()
+        elif changed or (snapshot_due and room and not commands_turn):
             events.send(("snapshot", engine.snapshot()))
             snapshot_due = False
             command_starved = forced
@@ -256,6 +260,33 @@ def _run(
         pass  # the parent went away: the caller zeroes the force and brakes
     finally:
         collector.close()
+
+
+def wait_mode(options: Mapping[str, Any]) -> str:
+    """The loop's wait between ticks, ``nap`` or ``sleep``, from the ``loop_wait`` option.
+
+    ``auto`` (the default) naps on a machine with two cores or more: the loop then keeps
+    one core busy (spinning to each deadline), which leaves the others to the server;
+    on a single core that would starve the server, so it sleeps instead.
+    """
+    mode = str(options.get("loop_wait", "auto"))
+    if mode == "auto":
+        return "nap" if (os.cpu_count() or 1) >= 2 else "sleep"
+    if mode not in ("nap", "sleep"):
+        raise ValueError(f"loop_wait: must be 'auto', 'nap' or 'sleep', got {mode!r}")
+    return mode
+
+
+def wait_clock(options: Mapping[str, Any]) -> WallClock:
+    """The loop's clock and wait (:class:`WallClock`) from its options (see :func:`wait_mode`)."""
+    spin_s = float(options.get("loop_spin_us", 200.0)) * 1e-6
+    realtime = False
+    if hasattr(os, "sched_getscheduler"):
+        realtime = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    nap_s = None
+    if wait_mode(options) == "nap":
+        nap_s = float(options.get("loop_nap_us", 100.0)) * 1e-6
+    return WallClock(spin_s, nap_s=nap_s, yield_spin=realtime)
 
 
 class _Collector:

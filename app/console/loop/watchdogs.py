@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -54,32 +55,75 @@ class Clock(Protocol):
 
 
 class WallClock:
-    """``time.perf_counter`` from construction, and ``time.sleep``.
+    """``time.perf_counter`` from construction, and a wait that ends on time.
+
+    Two ways to wait (:func:`sleep_part` decides how much of a wait is slept):
+
+    * ``nap_s`` None ("sleep"): sleep all but the last ``spin_s`` seconds of the wait and
+      spin through those: the OS wakes a sleeper ~0.1 ms late, and later under load, so
+      spinning the tail trades a little CPU for punctual ticks. ``spin_s`` 0: plain sleep.
+    * ``nap_s`` given ("nap"): sleep only ``nap_s`` at the start of the wait (never
+      closer than ``spin_s`` to its end), then spin to the end. On a virtual machine a
+      core that idles for most of each millisecond comes back with cold caches (the
+      same tick's work measured ~1.5-2x slower after a 0.8 ms sleep than after a spin);
+      the short nap still gives the core to other tasks once a tick, and keeps a
+      real-time loop well inside Linux's real-time budget (95 % of each second).
+
+    While it spins, a loop at real-time priority calls ``sched_yield`` each turn
+    (``yield_spin``): that releases Python's lock for the process's other threads (an
+    NXT's servo thread, a Zenoh callback) without idling the core, as Linux hands a
+    real-time task's core only to real-time tasks of its own priority. (At normal
+    priority it would give the core to any task for up to a scheduler slice, so there
+    the spin does not yield.)
 
     Args:
-        spin_s: :meth:`sleep` sleeps all but the last ``spin_s`` seconds and spins
-            through those: the OS wakes a sleeper ~0.1 ms late, and later under load,
-            so spinning the tail trades a little CPU for punctual ticks. 0: plain sleep.
+        spin_s: the part of each wait always spun, seconds, >= 0.
+        nap_s: None, or the nap at the start of each wait, seconds, >= 0.
+        yield_spin: call ``os.sched_yield`` on each turn of the spin.
     """
 
-    def __init__(self, spin_s: float = 0.0) -> None:
+    def __init__(
+        self, spin_s: float = 0.0, nap_s: float | None = None, yield_spin: bool = False
+    ) -> None:
         if not (math.isfinite(spin_s) and spin_s >= 0.0):
             raise ValueError(f"spin_s: must be finite and >= 0, got {spin_s!r}")
+        if nap_s is not None and not (math.isfinite(nap_s) and nap_s >= 0.0):
+            raise ValueError(f"nap_s: must be None or finite and >= 0, got {nap_s!r}")
         self._t0 = time.perf_counter()
         self.spin_s = float(spin_s)
+        self.nap_s = None if nap_s is None else float(nap_s)
+        self.yield_spin = bool(yield_spin) and hasattr(os, "sched_yield")
 
     def now(self) -> float:
         return time.perf_counter() - self._t0
 
     def sleep(self, dt_s: float) -> None:
-        if self.spin_s <= 0.0:
+        part = sleep_part(dt_s, self.spin_s, self.nap_s)
+        if part >= dt_s:
             time.sleep(dt_s)
             return
         until = time.perf_counter() + dt_s
-        if dt_s > self.spin_s:
-            time.sleep(dt_s - self.spin_s)
-        while time.perf_counter() < until:
-            pass
+        if part > 0.0:
+            time.sleep(part)
+        if self.yield_spin:
+            while time.perf_counter() < until:
+                os.sched_yield()
+        else:
+            while time.perf_counter() < until:
+                pass
+
+
+def sleep_part(dt_s: float, spin_s: float, nap_s: float | None) -> float:
+    """How much of a wait of ``dt_s`` seconds :class:`WallClock` sleeps (it spins the rest).
+
+    ``nap_s`` None: all but the last ``spin_s`` (the whole wait when ``spin_s`` is 0);
+    else ``nap_s``, cut short so that at least ``spin_s`` is left to spin. Never negative.
+    """
+    if dt_s <= 0.0:
+        return 0.0
+    if nap_s is None:
+        return dt_s if spin_s <= 0.0 else max(0.0, dt_s - spin_s)
+    return max(0.0, min(nap_s, dt_s - spin_s))
 
 
 class SimClock:
