@@ -122,11 +122,13 @@ def bench_sections(loop_s: float = 10.0) -> dict[str, Any]:
 
 
 def section_loop(opts: Any) -> dict[str, Any]:
-    """``SECTIONS["loop"]`` for app/bench/cli.py: 10 s (1 s quick) at the default tail spin,
-    then the same with plain sleep (``sleep_only``) for comparison, in one run."""
+    """``SECTIONS["loop"]`` for app/bench/cli.py: 10 s (1 s quick) with the default wait,
+    then, in the same run for comparison, the sleeping wait with its 200 us spun tail
+    (``sleep_spin``: the default before the nap) and with plain sleep (``sleep_only``)."""
     duration = 1.0 if bool(getattr(opts, "quick", False)) else 10.0
     out = bench_loop(duration_s=duration)
-    out["sleep_only"] = bench_loop(duration_s=duration, spin_us=0.0)
+    out["sleep_spin"] = bench_loop(duration_s=duration, spin_us=200.0, wait="sleep")
+    out["sleep_only"] = bench_loop(duration_s=duration, spin_us=0.0, wait="sleep")
     return out
 
 

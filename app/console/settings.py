@@ -112,8 +112,8 @@ class Settings(BaseSettings):
         loop_wait: how the loop waits between ticks: ``nap`` (sleep ``loop_nap_us``
             after each tick, then spin to the deadline: the loop keeps one core busy, and
             its ticks run on warm caches), ``sleep`` (sleep until ``loop_spin_us`` before
-            the deadline, then spin) or ``auto`` (``nap`` with two cores or more, else
-            ``sleep``). See :class:`app.console.loop.watchdogs.WallClock`.
+            the deadline, then spin) or ``auto`` (``nap`` with two cores or more and a
+            simulated arm, else ``sleep``; see :func:`app.console.loop.process.wait_mode`).
         loop_nap_us: the nap after each tick in ``nap`` mode, microseconds.
         loop_spin_us: the part of each wait always spun, microseconds: the tail before
             the deadline in ``sleep`` mode (0 sleeps all the way), and what a nap never

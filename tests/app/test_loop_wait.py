@@ -64,6 +64,10 @@ def test_auto_naps_with_two_cores_and_sleeps_on_one(monkeypatch: pytest.MonkeyPa
     assert wait_mode({"loop_wait": "auto"}) == "sleep"
     assert wait_clock({}).nap_s is None
     assert wait_mode({"loop_wait": "nap"}) == "nap"
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    # A real NXT's servo thread shares the interpreter lock: the loop sleeps.
+    assert wait_mode({"arm": "socket:127.0.0.1:2000"}) == "sleep"
+    assert wait_mode({"arm": "sim"}) == "nap"
     with pytest.raises(ValueError, match="loop_wait"):
         wait_mode({"loop_wait": "doze"})
 
@@ -103,3 +107,35 @@ def test_the_explanation_is_due_after_its_period_or_a_rule_edit() -> None:
         assert e.explanation_due()
     finally:
         e.close()
+
+
+def test_the_loops_other_threads_get_its_nice_value() -> None:
+    """An NXT's servo thread (or a Zenoh callback's) serves the loop: it gets the loop's
+    nice value, not the normal priority it was started with."""
+    import subprocess
+    import sys
+
+    code = """
+import os, threading, time
+from app.console.loop.process import _raise_priority
+ready = threading.Event()
+tid = []
+def work():
+    tid.append(threading.get_native_id()); ready.set(); time.sleep(5)
+threading.Thread(target=work, daemon=True).start()
+ready.wait()
+try:
+    os.setpriority(os.PRIO_PROCESS, 0, os.getpriority(os.PRIO_PROCESS, 0))
+    os.setpriority(os.PRIO_PROCESS, tid[0], -5)
+    os.setpriority(os.PRIO_PROCESS, tid[0], 0)
+except OSError:
+    print("refused"); raise SystemExit
+_raise_priority(-7, 0)
+print(os.getpriority(os.PRIO_PROCESS, tid[0]), os.getpriority(os.PRIO_PROCESS, 0))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    ).stdout.split()
+    if out == ["refused"]:
+        pytest.skip("this user may not lower nice values")
+    assert out == ["-7", "-7"]

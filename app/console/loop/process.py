@@ -117,6 +117,7 @@ def _raise_priority(nice: int, realtime: int = 0) -> str:
     privilege the loop runs at normal priority, and says so.
     """
     notes = []
+    _favour_other_threads(nice)
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
         try:
             # Reset on fork: a child of the loop (none today) must not inherit it.
@@ -133,6 +134,32 @@ def _raise_priority(nice: int, realtime: int = 0) -> str:
         except OSError as exc:
             notes.append(f"loop priority unchanged (nice {nice} refused: {exc.strerror})")
     return "; ".join(notes)
+
+
+def _favour_other_threads(nice: int) -> None:
+    """Give the process's other threads (an NXT's servo thread, a Zenoh callback's) the
+    loop's nice value: they serve the loop, and at normal priority on a loaded machine
+    they wait in the run queue long enough to trip the arm's watchdog. Linux only
+    (each thread has its own nice value there); best effort, silently."""
+    if nice >= 0 or not hasattr(os, "setpriority"):
+        return
+    me = threading.get_native_id()
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return
+    for tid in tids:
+        if tid != me:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+
+
+def is_realtime() -> bool:
+    """True when the calling thread runs under a real-time policy (FIFO or round robin)."""
+    if not hasattr(os, "sched_getscheduler"):
+        return False
+    policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    return policy in (os.SCHED_FIFO, os.SCHED_RR)
 
 
 def _child_main(
@@ -265,13 +292,17 @@ def _run(
 def wait_mode(options: Mapping[str, Any]) -> str:
     """The loop's wait between ticks, ``nap`` or ``sleep``, from the ``loop_wait`` option.
 
-    ``auto`` (the default) naps on a machine with two cores or more: the loop then keeps
-    one core busy (spinning to each deadline), which leaves the others to the server;
-    on a single core that would starve the server, so it sleeps instead.
+    ``auto`` (the default) naps on a machine with two cores or more when the arm is
+    simulated: the loop then keeps one core busy (spinning to each deadline), which
+    leaves the others to the server. It sleeps instead on a single core (the spin
+    would starve the server) and with a real NXT, whose servo thread shares the loop
+    process's interpreter lock: a spinning loop hands the lock over only during its
+    naps, which slows the servo's telegram exchanges to about one a millisecond.
     """
     mode = str(options.get("loop_wait", "auto"))
     if mode == "auto":
-        return "nap" if (os.cpu_count() or 1) >= 2 else "sleep"
+        shares_lock = str(options.get("arm", "sim")) != "sim"
+        return "nap" if (os.cpu_count() or 1) >= 2 and not shares_lock else "sleep"
     if mode not in ("nap", "sleep"):
         raise ValueError(f"loop_wait: must be 'auto', 'nap' or 'sleep', got {mode!r}")
     return mode
@@ -280,13 +311,10 @@ def wait_mode(options: Mapping[str, Any]) -> str:
 def wait_clock(options: Mapping[str, Any]) -> WallClock:
     """The loop's clock and wait (:class:`WallClock`) from its options (see :func:`wait_mode`)."""
     spin_s = float(options.get("loop_spin_us", 200.0)) * 1e-6
-    realtime = False
-    if hasattr(os, "sched_getscheduler"):
-        realtime = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
     nap_s = None
     if wait_mode(options) == "nap":
         nap_s = float(options.get("loop_nap_us", 100.0)) * 1e-6
-    return WallClock(spin_s, nap_s=nap_s, yield_spin=realtime)
+    return WallClock(spin_s, nap_s=nap_s, yield_spin=is_realtime())
 
 
 class _Collector:
