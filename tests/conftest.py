@@ -20,6 +20,13 @@ settings.register_profile(
 )
 settings.load_profile("ci")
 
+# The console's loops in the suite sleep between ticks rather than nap and spin (the
+# product's default on two cores): a spinning loop keeps a core busy, and the suite runs
+# a browser, a server and a loop at once on two cores. tests/app/test_loop_wait.py
+# covers the nap (explicit options), and ``fuzzyforce bench`` times the default. A run
+# may still choose: an exported FUZZYFORCE_LOOP_WAIT is kept.
+os.environ.setdefault("FUZZYFORCE_LOOP_WAIT", "sleep")
+
 #: What a run can require: the browser tests (Debian's chromium and Playwright), the
 #: independent .fis reader (Debian's fuzzylite) and Foxglove's published JSON schemas
 #: (``scripts/foxglove_schemas``, from npm) that recordings are checked against.

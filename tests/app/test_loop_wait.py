@@ -139,3 +139,21 @@ print(os.getpriority(os.PRIO_PROCESS, tid[0]), os.getpriority(os.PRIO_PROCESS, 0
     if out == ["refused"]:
         pytest.skip("this user may not lower nice values")
     assert out == ["-7", "-7"]
+
+
+@pytest.mark.parametrize("wait", ["nap", "sleep"])
+def test_a_loop_process_runs_with_either_wait(wait: str) -> None:
+    """The loop process ticks with the wait it was given, and says which in its state."""
+    from app.console.loop.process import LoopProcess
+
+    lp = LoopProcess(Settings(viser=False, loop_wait=wait).loop_options())
+    lp.start()
+    try:
+        first = lp.snapshot()["loop"]["ticks"]
+        time.sleep(0.5)
+        snap = lp.snapshot()
+    finally:
+        lp.stop()
+    assert snap["status"] == "running"
+    assert snap["loop"]["wait"] == wait
+    assert snap["loop"]["ticks"] - first > 100

@@ -329,6 +329,12 @@ class LoopStatsOut(BaseModel):
     )
     late_1ms_ticks: int = Field(0, description="ticks that started more than 1 ms late")
     late_1ms_pct: float = Field(0.0, description="share of ticks more than 1 ms late, %")
+    wait: str = Field(
+        "",
+        description="how the loop waits between ticks: 'nap' (a short sleep, then a spin to "
+        "the deadline) or 'sleep' (sleep, then spin the last loop_spin_us); '' when not a "
+        "live loop",
+    )
 
 
 class ComponentOut(BaseModel):

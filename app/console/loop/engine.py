@@ -442,6 +442,9 @@ class Engine:
         self.device_position = np.zeros(3)
         self.t_s = 0.0
         self.hz = float(options.get("loop_hz", 1000.0))
+        #: How the loop process waits between ticks (``nap`` or ``sleep``; '' when the
+        #: engine runs outside one).
+        self.loop_wait = ""
         self.stats = _LoopStats.create(max(2, int(self.hz)))
         self._explained: tuple[float, int, dict[str, Any] | None] = (-math.inf, 0, None)
         self._init_safety(options)
@@ -943,7 +946,7 @@ def _snapshot(e: Engine) -> dict[str, Any]:
         "method": e.method,
         "rules_version": e.rules_version,
         "params": e.params(),
-        "loop": e.stats.summary(),
+        "loop": {**e.stats.summary(), "wait": e.loop_wait},
         "components": comps,
         "device_force": e.force_n.tolist(),
         "device_position": e.device_position.tolist(),

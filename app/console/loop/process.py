@@ -228,6 +228,7 @@ def _run(
     note = _raise_priority(int(options.get("loop_nice", -10)), int(options.get("loop_realtime", 0)))
     if note:
         engine.notes.append(note)
+    engine.loop_wait = wait_mode(options)
     ready = {
         "snapshot": engine.snapshot(),
         "rules": rules,
