@@ -34,7 +34,13 @@ class DeviceError(RuntimeError):
     """A device could not be opened or stopped answering; the message says what to do."""
 
 
-@dataclass(frozen=True)
+# The readings are frozen dataclasses with their own __init__: one is made per device
+# call, every millisecond, and the generated one sets each field through
+# object.__setattr__ (a frozen class's price), twice the cost of filling the instance
+# dict. The defaults below repeat the fields' (tests/drivers hold the two to agree).
+
+
+@dataclass(frozen=True, init=False)
 class HapticReading:
     """One sample from the haptic device.
 
@@ -51,8 +57,17 @@ class HapticReading:
     homed: bool = True
     t_s: float = 0.0
 
+    def __init__(
+        self, position_m: FloatArray, buttons: int = 0, homed: bool = True, t_s: float = 0.0
+    ) -> None:
+        d = self.__dict__
+        d["position_m"] = position_m
+        d["buttons"] = buttons
+        d["homed"] = homed
+        d["t_s"] = t_s
 
-@dataclass(frozen=True)
+
+@dataclass(frozen=True, init=False)
 class ArmReading:
     """The latest measured state of the arm.
 
@@ -65,6 +80,12 @@ class ArmReading:
     q_rad: FloatArray
     t_s: float
     fresh: bool = True
+
+    def __init__(self, q_rad: FloatArray, t_s: float, fresh: bool = True) -> None:
+        d = self.__dict__
+        d["q_rad"] = q_rad
+        d["t_s"] = t_s
+        d["fresh"] = fresh
 
 
 @dataclass

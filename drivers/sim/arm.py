@@ -121,6 +121,9 @@ class SimArm:
         self._af, self._ai, self._jf, self._ji = af, ai, jf, ji
         self._qt = np.zeros(cap, dtype=np.float64)
         self._qc = np.zeros((cap, 3, sk.COMMAND.size), dtype=np.int64)
+        # Views of the rows the per-call methods read and write (no layout look-ups).
+        self._latest_q = jf[mk.JOINT_F.latest_q]
+        self._target_q = jf[mk.JOINT_F.target_q]
 
     # ------------------------------------------------------------ ArmDevice
 
@@ -144,19 +147,18 @@ class SimArm:
         """Advance to ``now_s``, then set the target (3,), radians; the next tick uses it."""
         q = _checked_target(q_rad)
         self._advance_to(now_s)
-        self._jf[mk.JOINT_F.target_q] = q
-        self._ai[mk.ARM_I.has_target] = 1
-        self._ai[mk.ARM_I.braked] = 0
+        self._target_q[:] = q
+        ai = self._ai
+        ai[_HAS_TARGET] = 1
+        ai[_BRAKED] = 0
 
     def read(self, now_s: float) -> ArmReading:
         """Advance to ``now_s``; return the angles the host last received (one latency old)."""
         self._advance_to(now_s)
-        seq = int(self._ai[mk.ARM_I.latest_seq])
+        seq: int = self._ai.item(_LATEST_SEQ)
         fresh = seq != self._read_seq
         self._read_seq = seq
-        return ArmReading(
-            self._jf[mk.JOINT_F.latest_q].copy(), float(self._af[mk.ARM_F.t_latest]), fresh
-        )
+        return ArmReading(self._latest_q.copy(), self._af.item(_T_LATEST), fresh)
 
     def brake(self) -> None:
         """Brake every motor from the next tick on, holding where the arm is."""
@@ -190,7 +192,7 @@ class SimArm:
 
     def _run_kernel(self, now_s: float) -> None:
         model = self.model
-        model.sync_params()
+        model.refresh_params()
         mf, mi, mp = model.kernel_arrays()
         t_s, status = mk.advance_arm(
             mf, mi, mp, self._af, self._ai, self._jf, self._ji, self._qt, self._qc,
@@ -208,10 +210,18 @@ class SimArm:
         ]
 
 
+# Offsets of the arm's flags and times that the per-call methods use.
+_HAS_TARGET = mk.ARM_I.has_target
+_BRAKED = mk.ARM_I.braked
+_LATEST_SEQ = mk.ARM_I.latest_seq
+_T_LATEST = mk.ARM_F.t_latest
+
+
 def _checked_target(q_rad: FloatArray) -> FloatArray:
-    """:func:`drivers.nxt.servo.check_target`, with a short path for a finite (3,) float64 array."""
+    """:func:`drivers.nxt.servo.check_target`, with a short path for a finite (3,) float64
+    array (returned as it is: the caller only copies its values)."""
     if type(q_rad) is np.ndarray and q_rad.shape == (3,) and q_rad.dtype == np.float64:
         a, b, c = q_rad.tolist()
         if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
-            return q_rad.copy()
+            return q_rad
     return check_target(q_rad)

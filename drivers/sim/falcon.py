@@ -178,6 +178,45 @@ class ScriptedHand:
         self._x = x
         return np.array(x, dtype=np.float64)
 
+    def position_floats(self) -> tuple[float, float, float]:
+        """:attr:`position_in_device` as three floats (no array)."""
+        return self._x
+
+    def step_constrained(
+        self,
+        steps: int,
+        dt_s: float,
+        lo_in_device: tuple[float, float, float],
+        hi_in_device: tuple[float, float, float],
+    ) -> int:
+        """``steps`` times :meth:`step` by ``dt_s`` then :meth:`constrain` to the box, in
+        floats (the simulated Falcon's per-exchange path: no array per step).
+
+        Returns:
+            How many of the steps ended outside the box (and were clipped).
+        """
+        clips = 0
+        lo0, lo1, lo2 = lo_in_device
+        hi0, hi1, hi2 = hi_in_device
+        for _ in range(steps):
+            x = self._evaluate(self.t_s + dt_s)
+            self.t_s += dt_s
+            a, b, c = x
+            # constrain()'s min(max(v, lo), hi), spelled as the comparisons the builtins
+            # make (max keeps v unless lo > v; min keeps it unless hi < it): same floats.
+            a = lo0 if lo0 > a else a
+            a = hi0 if hi0 < a else a
+            b = lo1 if lo1 > b else b
+            b = hi1 if hi1 < b else b
+            c = lo2 if lo2 > c else c
+            c = hi2 if hi2 < c else c
+            if a == x[0] and b == x[1] and c == x[2]:
+                self._x = x
+            else:
+                self._x = (a, b, c)
+                clips += 1
+        return clips
+
     def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
         """Clip the scripted position to the box; True if it was outside."""
         x = self._x
@@ -292,6 +331,8 @@ class SimFalcon:
         self._max_steps = math.floor(self.max_gap_s / self.substep_s + 1e-9)
         # The hand when it is an operator model (its compiled fast path), else None.
         self._operator: OperatorModel | None = None
+        # The hand when it is exactly a ScriptedHand (its float path), else None.
+        self._scripted: ScriptedHand | None = None
         self._last_now_s: float | None = None
         if hand is not None:
             self.attach_operator(hand)
@@ -370,17 +411,26 @@ class SimFalcon:
             # Integer step counts on a fixed grid: no drift from summing floats, and the
             # same trajectory whatever the spacing of the calls.
             target = math.floor((now - t0) / self.substep_s + 1e-9)
+            n = target - self._steps_done
             op = self._operator
-            if op is not None and target - self._steps_done <= self._max_steps:
+            if op is not None and n <= self._max_steps:
                 # The hot path (no pause to skip): force and tip are validated float
                 # tuples; the operator's kernel writes the clipped grip position.
                 position = np.empty(3)
                 self.clip_count += op.step_validated(
-                    target - self._steps_done, self.substep_s, self._force_n,
+                    n, self.substep_s, self._force_n,
                     self._tip_in_device, self._lo_t, self._hi_t, position,
                 )  # fmt: skip
                 if target > self._steps_done:
                     self._steps_done = target
+            elif n <= self._max_steps and (scripted := self._scripted) is not None:
+                # The demo's hot path: the scripted hand steps in floats.
+                if n > 0:
+                    self.clip_count += scripted.step_constrained(
+                        n, self.substep_s, self._lo_t, self._hi_t
+                    )
+                    self._steps_done = target
+                position = self._clipped(scripted.position_floats())
             else:
                 position = self._advance_to(now)
             if last is not None and now > last:
@@ -469,6 +519,8 @@ class SimFalcon:
             self._rest_m = self._hand.position_in_device
         self._hand = hand
         self._operator = hand if isinstance(hand, OperatorModel) else None
+        # Not a subclass: one that overrides step or constrain takes the generic path.
+        self._scripted = hand if type(hand) is ScriptedHand else None
 
     @property
     def hand(self) -> Hand | None:
@@ -494,20 +546,30 @@ class SimFalcon:
     def position_in_device(self) -> FloatArray:
         """(3,) grip position now, clipped to the workspace, device frame, metres."""
         hand = self._hand
-        if isinstance(hand, OperatorModel):
-            x: Sequence[float] = hand.position_vec3
+        scripted = self._scripted
+        if scripted is not None:
+            x: Sequence[float] = scripted.position_floats()
+        elif isinstance(hand, OperatorModel):
+            x = hand.position_vec3
         else:
             x = np.asarray(
                 hand.position_in_device if hand is not None else self._rest_m, dtype=np.float64
             ).tolist()
-        # Plain floats: np.clip costs more than the rest of an exchange.
-        lo, hi = self._lo_t, self._hi_t
+        return self._clipped(x)
+
+    def _clipped(self, x: Sequence[float]) -> FloatArray:
+        """(3,) ``x`` clipped to the workspace, as a new array."""
+        # Plain floats: np.clip costs more than the rest of an exchange. Each axis is
+        # min(max(v, lo), hi) spelled as the comparisons the builtins make (max keeps v
+        # unless lo > v, min keeps it unless hi < it): the same floats, fewer calls.
+        lo0, lo1, lo2 = self._lo_t
+        hi0, hi1, hi2 = self._hi_t
+        a, b, c = float(x[0]), float(x[1]), float(x[2])
+        a = lo0 if lo0 > a else a
+        b = lo1 if lo1 > b else b
+        c = lo2 if lo2 > c else c
         return np.array(
-            [
-                min(max(float(x[0]), lo[0]), hi[0]),
-                min(max(float(x[1]), lo[1]), hi[1]),
-                min(max(float(x[2]), lo[2]), hi[2]),
-            ],
+            [hi0 if hi0 < a else a, hi1 if hi1 < b else b, hi2 if hi2 < c else c],
             dtype=np.float64,
         )
 
@@ -564,6 +626,14 @@ class SimFalcon:
             )  # fmt: skip
             self._steps_done = max(target, self._steps_done)
             return position
+        scripted = self._scripted
+        if scripted is not None:
+            if n > 0:
+                self.clip_count += scripted.step_constrained(
+                    n, self.substep_s, self._lo_t, self._hi_t
+                )
+            self._steps_done = max(target, self._steps_done)
+            return None
         hand = self._hand
         for _ in range(max(n, 0)):
             if hand is not None:

@@ -115,6 +115,10 @@ class NxtMotorModel:
     _mi: IntArray = field(init=False, repr=False)
     _mp: FloatArray = field(init=False, repr=False)
     _views: list[OutputState | None] = field(init=False, repr=False)
+    # What ``mp`` was last filled from: (params, battery_mv).
+    _synced: tuple[MotorParams, float] | None = field(
+        init=False, repr=False, compare=False, default=None
+    )
 
     def __post_init__(self) -> None:
         if not 0 <= self.battery_mv <= 0xFFFF:
@@ -225,6 +229,18 @@ class NxtMotorModel:
         mp[mk.MOTOR_P.dead_band] = p.dead_band_power
         mp[mk.MOTOR_P.ramp_time] = p.ramp_time_s
         mp[mk.MOTOR_P.battery_mv] = self.battery_mv
+        self._synced = (p, self.battery_mv)
+
+    def refresh_params(self) -> None:
+        """:meth:`sync_params` if ``params`` or ``battery_mv`` changed since it last ran.
+
+        ``params`` is frozen, so an unchanged object means unchanged constants; the
+        kernels only read ``mp``. This is what a caller that advances the kernels every
+        millisecond runs instead of copying the eight numbers each time.
+        """
+        synced = self._synced
+        if synced is None or synced[0] is not self.params or synced[1] != self.battery_mv:
+            self.sync_params()
 
     # ------------------------------------------------------------ truth, for tests and views
 

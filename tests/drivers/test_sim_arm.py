@@ -27,7 +27,7 @@ from drivers.nxt.servo import (
 )
 from drivers.sim import motor_kernels as mk
 from drivers.sim.arm import SimArm, command_to_state
-from drivers.sim.motors import NxtMotorModel
+from drivers.sim.motors import MotorParams, NxtMotorModel
 
 TARGET = np.array([0.5, 0.8, -1.0])
 
@@ -460,3 +460,29 @@ def test_compiled_arm_kernel_is_its_python_form_exactly(monkeypatch: pytest.Monk
     monkeypatch.setattr(mk, "servo_update", sk.servo_update.py_func)  # type: ignore[attr-defined]
     monkeypatch.setattr(mk, "servo_set_target", sk.servo_set_target.py_func)  # type: ignore[attr-defined]
     assert _drive_both(fast, slow, 1.0) == 50
+
+
+def test_motor_constants_changed_mid_run_act_as_if_copied_every_call(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The arm copies the motor constants into the kernel only when they changed; a run
+    # that swaps params and the battery mid-way is the run that copies them every call.
+    def run(swap: bool) -> bytes:
+        arm = SimArm(MotorMap.default())
+        arm.open()
+        out = []
+        for k in range(1500):
+            t = k * 1e-3
+            if swap and k == 400:
+                arm.model.params = MotorParams(tau_s=0.06, no_load_rpm=120.0)
+            if swap and k == 900:
+                arm.model.battery_mv = 6500
+            arm.set_target(TARGET * min(1.0, t), t)
+            r = arm.read(t)
+            out.append(np.concatenate([r.q_rad, [r.t_s, r.fresh], arm.true_q_rad]))
+        return np.array(out).tobytes()
+
+    lazy, lazy_fixed = run(True), run(False)
+    monkeypatch.setattr(NxtMotorModel, "refresh_params", NxtMotorModel.sync_params)
+    assert run(True) == lazy
+    assert lazy != lazy_fixed  # the swaps did change the run

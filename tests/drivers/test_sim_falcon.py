@@ -393,6 +393,63 @@ def test_exchange_validation_leaves_state_unchanged() -> None:
     assert dev.sim_time_s == pytest.approx(1.1)
 
 
+class _GenericScript(ScriptedHand):
+    """A scripted hand the Falcon drives through the generic Hand calls (a subclass
+    does not take the float path, which is for ScriptedHand itself)."""
+
+
+def test_scripted_hand_float_path_is_the_generic_hand_path_bit_for_bit() -> None:
+    # The demo's path: a script that leaves the box (clipped), forces in and out of the
+    # limit (and NaN), calls spaced irregularly, on the same instant, and past max_gap_s.
+    def script(t: float) -> np.ndarray:
+        return CENTRE + np.array([0.07 * math.sin(3.0 * t), 0.04 * math.cos(5.0 * t), -0.06 * t])
+
+    trajectories = (lissajous(amplitude_m=(0.08, 0.02, 0.06)), script)
+    rng = np.random.default_rng(3)
+    gaps = rng.choice(
+        [1e-3, 1e-3, 0.4e-3, 2.7e-3, 0.0, 0.3], size=3000, p=[0.5, 0.2, 0.1, 0.1, 0.08, 0.02]
+    )
+    forces = rng.normal(scale=4.0, size=(3000, 3))
+    forces[::97, 1] = np.nan
+    for trajectory in trajectories:
+        fast = open_falcon(ScriptedHand(trajectory), max_gap_s=0.1)
+        slow = open_falcon(_GenericScript(trajectory), max_gap_s=0.1)
+        assert fast._scripted is not None and slow._scripted is None  # the two paths
+        t = 0.0
+        for gap, f in zip(gaps, forces, strict=True):
+            t += float(gap)
+            a, b = fast.exchange(f, t), slow.exchange(f, t)
+            assert a.position_m.tobytes() == b.position_m.tobytes()
+            assert (a.buttons, a.homed, a.t_s) == (b.buttons, b.homed, b.t_s)
+        assert fast.clip_count == slow.clip_count > 100
+        assert fast.skipped_s == slow.skipped_s > 0.0
+        assert fast.force_n.tobytes() == slow.force_n.tobytes()
+        assert fast.position_in_device.tobytes() == slow.position_in_device.tobytes()
+        assert fast.hand.t_s == slow.hand.t_s  # type: ignore[union-attr]
+        assert (fast.nan_force_count, fast.clamped_force_count) == (
+            slow.nan_force_count,
+            slow.clamped_force_count,
+        )
+
+
+def test_scripted_hand_float_step_is_step_then_constrain() -> None:
+    lo, hi = (-0.01, -0.01, 0.12), (0.01, 0.01, 0.13)
+    traj = lissajous(amplitude_m=(0.02, 0.005, 0.01))
+    a, b = ScriptedHand(traj), ScriptedHand(traj)
+    clips = 0
+    for _ in range(2000):
+        b.step(1e-3, np.zeros(3))
+        clips += b.constrain(lo, hi)
+    assert a.step_constrained(2000, 1e-3, lo, hi) == clips > 100
+    assert a.position_floats() == tuple(b.position_in_device.tolist())
+    assert a.t_s == b.t_s
+    # A script that turns non-finite stops at that step, the steps before it kept.
+    bad = ScriptedHand(lambda t: CENTRE if t < 0.0025 else np.array([0.0, math.inf, 0.1]))
+    with pytest.raises(SimFalconError, match="trajectory"):
+        bad.step_constrained(5, 1e-3, lo, hi)
+    assert bad.t_s == pytest.approx(2e-3)
+
+
 def test_a_long_pause_is_skipped_not_simulated() -> None:
     dev = open_falcon(OperatorModel(PATH_X, FAST, seed=0), max_gap_s=0.2)
     dev.exchange(np.zeros(3), 0.0)
