@@ -94,6 +94,8 @@ class SimArm:
         )
         self._t0: float | None = None
         self._read_seq = 0
+        # The kernel's next event, seconds: before it, a call only moves the motors on.
+        self._next_event_s = -math.inf
         self._build_state()
         # Compile (or load from numba's cache) now: nothing is due before +inf.
         self._run_kernel(self.model.t_s)
@@ -186,8 +188,18 @@ class SimArm:
             af[mk.ARM_F.t_tick] = t_tick
             ai[mk.ARM_I.sample_pending] = 1
             ai[mk.ARM_I.tick] = 1
-        if now_s <= model.t_s:
+            self._next_event_s = -math.inf  # events are scheduled now: ask the kernel
+        t_model = float(model.t_s)
+        if now_s <= t_model:
             return  # time never runs backwards; an older now_s changes nothing
+        if now_s < self._next_event_s:
+            # No event is due by now_s: all the kernel would do is move the motors on by
+            # now_s - t_model (its last step), which the model does before anyone looks.
+            model.refresh_params()
+            dt = float(now_s) - t_model
+            model.advance_later(dt)
+            model.t_s = t_model + dt
+            return
         self._run_kernel(now_s)
 
     def _run_kernel(self, now_s: float) -> None:
@@ -202,6 +214,17 @@ class SimArm:
         model.states_changed()
         if status != mk.ARM_OK:  # pragma: no cover - the capacity covers the latency
             raise RuntimeError(f"command queue: more than {self._qt.shape[0]} commands in flight")
+        self._next_event_s = self._next_event()
+
+    def _next_event(self) -> float:
+        """When the kernel's next event is due, seconds (its own choice of the earliest)."""
+        af, ai = self._af, self._ai
+        t = af.item(_T_TICK)
+        if ai.item(_SAMPLE_PENDING) != 0:
+            t = min(t, af.item(_T_SAMPLE))
+        if ai.item(_QUEUE_LEN) > 0:
+            t = min(t, self._qt.item(ai.item(_QUEUE_HEAD)))
+        return t
 
     def _counts(self) -> list[int]:
         return [
@@ -215,6 +238,11 @@ _HAS_TARGET = mk.ARM_I.has_target
 _BRAKED = mk.ARM_I.braked
 _LATEST_SEQ = mk.ARM_I.latest_seq
 _T_LATEST = mk.ARM_F.t_latest
+_T_TICK = mk.ARM_F.t_tick
+_T_SAMPLE = mk.ARM_F.t_sample
+_SAMPLE_PENDING = mk.ARM_I.sample_pending
+_QUEUE_LEN = mk.ARM_I.queue_len
+_QUEUE_HEAD = mk.ARM_I.queue_head
 
 
 def _checked_target(q_rad: FloatArray) -> FloatArray:

@@ -299,6 +299,22 @@ def advance_motors(mf: FloatArray, mi: IntArray, mp: FloatArray, dt_s: float) ->
 advance_motors = compile_kernel(advance_motors)
 
 
+def advance_motors_each(mf: FloatArray, mi: IntArray, mp: FloatArray, dts: FloatArray) -> int:
+    """:func:`advance_motors` by each of ``dts`` in turn (seconds, finite, > 0): the same
+    calls, in the same order, as one per interval.
+
+    Returns:
+        Bit mask of the ports whose OutputState fields changed in any of them.
+    """
+    changed = 0
+    for k in range(dts.shape[0]):
+        changed |= advance_motors(mf, mi, mp, dts[k])
+    return changed
+
+
+advance_motors_each = compile_kernel(advance_motors_each)
+
+
 def advance_arm(
     mf: FloatArray,
     mi: IntArray,

@@ -82,6 +82,10 @@ class MotorParams:
         return self.no_load_rpm * 6.0
 
 
+# At most this many intervals are held back (a bound on the catch-up's work).
+_MAX_PENDING = 64
+
+
 def _idle_state(port: int) -> OutputState:
     return OutputState(port, 0, 0, REG_IDLE, 0, RUN_IDLE, 0)
 
@@ -119,6 +123,10 @@ class NxtMotorModel:
     _synced: tuple[MotorParams, float] | None = field(
         init=False, repr=False, compare=False, default=None
     )
+    # Intervals (s) the motors still have to be advanced by, in order (advance_later):
+    # the first _n_pending of _pending (preallocated: nothing is allocated per call).
+    _pending: FloatArray = field(init=False, repr=False, compare=False)
+    _n_pending: int = field(init=False, repr=False, compare=False, default=0)
 
     def __post_init__(self) -> None:
         if not 0 <= self.battery_mv <= 0xFFFF:
@@ -129,6 +137,7 @@ class NxtMotorModel:
         self._mf[:, mk.MOTOR_F.low] = -math.inf
         self._mf[:, mk.MOTOR_F.high] = math.inf
         self._views = [None, None, None]
+        self._pending = np.empty(_MAX_PENDING, dtype=np.float64)
         for p in PORTS:
             self._write_state(_idle_state(p))
         for j in self.motor_map.joints:
@@ -138,11 +147,13 @@ class NxtMotorModel:
         self.sync_params()
         # Compile (or load from numba's cache) now, never inside the loop.
         mk.advance_motors(self._mf, self._mi, self._mp, 0.0)
+        mk.advance_motors_each(self._mf, self._mi, self._mp, np.zeros(0))
 
     # ------------------------------------------------------------ commands
 
     def set_output_state(self, state: OutputState) -> None:
         """Apply a SETOUTPUTSTATE (port 0xFF applies it to all three motors)."""
+        self._catch_up()
         state.validate()
         ports = PORTS if state.port == ALL_PORTS else (state.port,)
         for p in ports:
@@ -153,6 +164,7 @@ class NxtMotorModel:
 
     def get_output_state(self, port: int) -> OutputStateReply:
         """The GETOUTPUTSTATE content for ``port`` (0..2)."""
+        self._catch_up()
         self._check_port(port)
         enc = self._encoder(port)
         mi = self._mi[port]
@@ -166,6 +178,7 @@ class NxtMotorModel:
 
     def reset_motor_position(self, port: int, relative: bool) -> None:
         """RESETMOTORPOSITION: relative resets ``block_tacho_count``, absolute the others."""
+        self._catch_up()
         self._check_port(port)
         enc = self._encoder(port)
         if relative:
@@ -212,7 +225,32 @@ class NxtMotorModel:
         ``t_s`` up to date; :meth:`sync_params` refreshes ``mp`` from ``params``
         and ``battery_mv``.
         """
+        self._catch_up()
         return self._mf, self._mi, self._mp
+
+    def advance_later(self, dt_s: float) -> None:
+        """Advance the motors by ``dt_s`` seconds (finite, > 0) before anything next looks
+        at or changes them: the model's methods (and :meth:`kernel_arrays`) first run the
+        intervals held back, each as its own :func:`~drivers.sim.motor_kernels.advance_motors`
+        call, in order, so the floats are those of advancing at once.
+
+        For a caller that would otherwise run the kernel every millisecond only to move
+        the motors on (the simulated arm between its link's events). ``t_s`` is the
+        caller's to keep, as with :meth:`kernel_arrays`.
+        """
+        n = self._n_pending
+        self._pending[n] = dt_s
+        self._n_pending = n + 1
+        if n + 1 == _MAX_PENDING:
+            self._catch_up()
+
+    def _catch_up(self) -> None:
+        """Run the intervals :meth:`advance_later` held back."""
+        n = self._n_pending
+        if n:
+            self._n_pending = 0
+            mk.advance_motors_each(self._mf, self._mi, self._mp, self._pending[:n])
+            self._views = [None, None, None]
 
     def states_changed(self) -> None:
         """Forget the OutputState views: the arrays were changed from outside."""
@@ -220,6 +258,7 @@ class NxtMotorModel:
 
     def sync_params(self) -> None:
         """Copy ``params`` and ``battery_mv`` into the kernels' parameter array."""
+        self._catch_up()  # the intervals already passed run on the constants they had
         p, mp = self.params, self._mp
         mp[mk.MOTOR_P.no_load_rpm] = p.no_load_rpm
         mp[mk.MOTOR_P.nominal_mv] = p.nominal_mv
@@ -246,16 +285,19 @@ class NxtMotorModel:
 
     def motor_angle_deg(self, port: int) -> float:
         """True (unquantised) shaft angle of ``port`` since power-on, motor degrees."""
+        self._catch_up()
         self._check_port(port)
         return float(self._mf[port, mk.MOTOR_F.angle])
 
     def motor_speed_dps(self, port: int) -> float:
         """True shaft speed of ``port``, motor degrees per second."""
+        self._catch_up()
         self._check_port(port)
         return float(self._mf[port, mk.MOTOR_F.speed])
 
     def joint_angles_rad(self) -> FloatArray:
         """(3,) true joint angles (yaw, shoulder, elbow), radians."""
+        self._catch_up()
         angles = self._mf[:, mk.MOTOR_F.angle].tolist()
         return np.array([j.joint_rad(angles[j.port_index]) for j in self.motor_map.joints])
 
@@ -265,7 +307,7 @@ class NxtMotorModel:
         """Move simulated time forward by ``dt_s`` seconds (≥ 0) in 1 ms physics sub-steps."""
         if not (math.isfinite(dt_s) and dt_s >= 0.0):
             raise ValueError(f"dt_s: {dt_s} must be finite and >= 0")
-        self.sync_params()
+        self.sync_params()  # (which catches up first)
         changed = mk.advance_motors(self._mf, self._mi, self._mp, float(dt_s))
         if changed:
             for p in PORTS:

@@ -486,3 +486,61 @@ def test_motor_constants_changed_mid_run_act_as_if_copied_every_call(
     monkeypatch.setattr(NxtMotorModel, "refresh_params", NxtMotorModel.sync_params)
     assert run(True) == lazy
     assert lazy != lazy_fixed  # the swaps did change the run
+
+
+def test_calls_between_link_events_are_the_kernel_run_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Between the link's events the arm only holds back the motors' advance; a run that
+    # looks at the model at odd moments, brakes, closes and reopens, and swaps the motor
+    # constants is the run that calls the kernel every time.
+    rng = np.random.default_rng(11)
+    gaps = rng.choice(
+        [1e-3, 1e-3, 0.3e-3, 2.1e-3, 0.0, 0.05], size=4000, p=[0.6, 0.1, 0.1, 0.1, 0.05, 0.05]
+    )
+
+    def run() -> bytes:
+        arm = SimArm(MotorMap.default(), "bluetooth")
+        arm.open()
+        out = []
+        t = 0.0
+        for k, gap in enumerate(gaps):
+            t += float(gap)
+            if k % 3:
+                arm.set_target(TARGET * math.sin(0.002 * k), t)
+            r = arm.read(t)
+            out.append(np.concatenate([r.q_rad, [r.t_s, r.fresh, arm.model.t_s]]))
+            if k % 37 == 0:
+                out.append(arm.true_q_rad)
+            if k % 53 == 0:
+                s = arm.model.get_output_state(1)
+                out.append(np.array([s.tacho_count, s.block_tacho_count, s.state.power]))
+            if k % 89 == 0:
+                out.append(np.array([arm.model.motor_speed_dps(2), arm.model.motor_angle_deg(0)]))
+            if k == 1200:
+                arm.brake()
+            if k in (1700, 1703, 1708, 1714, 1721):  # some with motor advances held back
+                arm.model.params = MotorParams(
+                    tau_s=0.03 + 0.004 * (k % 7), no_load_rpm=150 + k % 9
+                )
+            if k == 2100:
+                arm.close()
+                arm.open()
+            if k == 2600:
+                arm.model.battery_mv = 7000
+        out.append(arm.true_q_rad)
+        return np.concatenate(out).tobytes()
+
+    calls = []
+    real = mk.advance_arm
+
+    def counted(*args: Any) -> tuple[float, int]:
+        calls.append(args[-1])
+        return real(*args)
+
+    monkeypatch.setattr(mk, "advance_arm", counted)
+    lazy = run()
+    lazy_calls = len(calls)
+    monkeypatch.setattr(SimArm, "_next_event", lambda self: -math.inf)  # the kernel every call
+    assert run() == lazy
+    assert lazy_calls < 0.2 * (len(calls) - lazy_calls)  # it did skip most kernel calls

@@ -286,3 +286,28 @@ def test_state_views_follow_the_physics_and_the_commands() -> None:
     # Views rebuilt from the arrays carry plain ints, as the protocol encoder expects.
     model.states_changed()
     assert all(type(v) is int for v in vars(model.get_output_state(1).state).values())
+
+
+def test_advance_later_is_advance_once_looked_at() -> None:
+    # Intervals held back run, in order, as soon as the model is looked at or changed:
+    # the same floats as advancing at once.
+    now, later = NxtMotorModel(), NxtMotorModel()
+    for m in (now, later):
+        m.set_output_state(
+            OutputState(0, 60, MODE_ON | MODE_REGULATED, REG_SPEED, 0, RUN_RUNNING, 0)
+        )
+        m.set_output_state(OutputState(2, -35, MODE_ON, REG_IDLE, 0, RUN_RUNNING, 40))
+    dts = [1e-3, 0.7e-3, 2.3e-3, 1e-3] * 40
+    for k, dt in enumerate(dts):
+        now.advance(dt)
+        later.advance_later(dt)
+        if k % 17 == 0:
+            assert later.get_output_state(2) == now.get_output_state(2)
+        if k == 90:
+            for m in (now, later):
+                m.params = MotorParams(tau_s=0.05)
+                m.sync_params()
+    assert later.motor_angle_deg(0) == now.motor_angle_deg(0)
+    assert later.motor_speed_dps(2) == now.motor_speed_dps(2)
+    assert later.joint_angles_rad().tobytes() == now.joint_angles_rad().tobytes()
+    assert later.get_output_state(2).state.run_state == RUN_IDLE  # the limit was reached
