@@ -149,7 +149,7 @@ class SimArm:
         """Advance to ``now_s``, then set the target (3,), radians; the next tick uses it."""
         q = _checked_target(q_rad)
         self._advance_to(now_s)
-        self._target_q[:] = q
+        self._target_q[...] = q
         ai = self._ai
         ai[_HAS_TARGET] = 1
         ai[_BRAKED] = 0
@@ -243,12 +243,14 @@ _T_SAMPLE = mk.ARM_F.t_sample
 _SAMPLE_PENDING = mk.ARM_I.sample_pending
 _QUEUE_LEN = mk.ARM_I.queue_len
 _QUEUE_HEAD = mk.ARM_I.queue_head
+# The native float64 dtype (any other, such as a byte-swapped one, takes check_target).
+_FLOAT64 = np.dtype(np.float64)
 
 
 def _checked_target(q_rad: FloatArray) -> FloatArray:
     """:func:`drivers.nxt.servo.check_target`, with a short path for a finite (3,) float64
     array (returned as it is: the caller only copies its values)."""
-    if type(q_rad) is np.ndarray and q_rad.shape == (3,) and q_rad.dtype == np.float64:
+    if type(q_rad) is np.ndarray and q_rad.dtype is _FLOAT64 and q_rad.shape == (3,):
         a, b, c = q_rad.tolist()
         if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
             return q_rad

@@ -26,6 +26,10 @@ from drivers.sim.person import OperatorModel
 
 FloatArray = NDArray[np.float64]
 
+_empty = np.empty  # (float64 by default) one global look-up on the exchange's path
+# The native float64 dtype: arrays of it give Python floats from tolist().
+_FLOAT64 = np.dtype(np.float64)
+
 # Centre of the Falcon's usable workspace in its own frame (libnifalcon's z is the
 # distance out from the body; 0.125 m is the middle of the grip's travel).
 FALCON_CENTRE_IN_DEVICE = (0.0, 0.0, 0.125)
@@ -333,6 +337,8 @@ class SimFalcon:
         self._operator: OperatorModel | None = None
         # The hand when it is exactly a ScriptedHand (its float path), else None.
         self._scripted: ScriptedHand | None = None
+        # The scripted hand's position as its last clipped step (here) left it, or None.
+        self._inside_x: tuple[float, float, float] | None = None
         self._last_now_s: float | None = None
         if hand is not None:
             self.attach_operator(hand)
@@ -379,9 +385,12 @@ class SimFalcon:
         """
         if self.info.state is not LinkState.CONNECTED:
             raise DeviceError("simulated Falcon is not open: call open() first")
-        if type(force_n) is np.ndarray and force_n.shape == (3,):
-            c = force_n.tolist()  # the hot path: one call, no intermediate array
-            f = (float(c[0]), float(c[1]), float(c[2]))
+        if type(force_n) is np.ndarray and force_n.dtype is _FLOAT64 and force_n.shape == (3,):
+            a, b, c = force_n.tolist()  # the hot path: Python floats in one call
+            f = (a, b, c)
+        elif type(force_n) is np.ndarray and force_n.shape == (3,):
+            c3 = force_n.tolist()
+            f = (float(c3[0]), float(c3[1]), float(c3[2]))
         else:
             f = _floats3(force_n, "force_n")
         if not math.isfinite(now_s):
@@ -430,7 +439,15 @@ class SimFalcon:
                         n, self.substep_s, self._lo_t, self._hi_t
                     )
                     self._steps_done = target
-                position = self._clipped(scripted.position_floats())
+                    self._inside_x = scripted.position_floats()
+                x = scripted.position_floats()
+                if x is self._inside_x:
+                    # What the clipped step left (nothing moved the hand since): inside
+                    # the box already, and clipping it again would give the same floats.
+                    position = _empty(3)
+                    position[0], position[1], position[2] = x
+                else:
+                    position = self._clipped(x)
             else:
                 position = self._advance_to(now)
             if last is not None and now > last:
@@ -521,6 +538,7 @@ class SimFalcon:
         self._operator = hand if isinstance(hand, OperatorModel) else None
         # Not a subclass: one that overrides step or constrain takes the generic path.
         self._scripted = hand if type(hand) is ScriptedHand else None
+        self._inside_x = None
 
     @property
     def hand(self) -> Hand | None:
@@ -568,10 +586,11 @@ class SimFalcon:
         a = lo0 if lo0 > a else a
         b = lo1 if lo1 > b else b
         c = lo2 if lo2 > c else c
-        return np.array(
-            [hi0 if hi0 < a else a, hi1 if hi1 < b else b, hi2 if hi2 < c else c],
-            dtype=np.float64,
-        )
+        out = _empty(3)  # filled element by element: cheaper than np.array of a list
+        out[0] = hi0 if hi0 < a else a
+        out[1] = hi1 if hi1 < b else b
+        out[2] = hi2 if hi2 < c else c
+        return out
 
     @property
     def force_n(self) -> FloatArray:
