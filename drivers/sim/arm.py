@@ -64,9 +64,13 @@ class SimArm:
 
     The events (tacho samples, servo ticks, delayed commands) and the motors
     between them run in one compiled call per :meth:`read` / :meth:`set_target`
-    (:func:`drivers.sim.motor_kernels.advance_arm`); its servo law is the compiled
-    function :class:`drivers.nxt.servo.JointServo` calls, so the two agree float for
-    float (tests/drivers/test_sim_arm.py also holds both to the law's earlier Python form).
+    (:func:`drivers.sim.motor_kernels.advance_arm`) that has an event due; its servo
+    law is the compiled function :class:`drivers.nxt.servo.JointServo` calls, so the
+    two agree float for float (tests/drivers/test_sim_arm.py also holds both to the
+    law's earlier Python form). A call with no event due (most of them: the link has
+    three per servo cycle) only hands the motors' advance to the model
+    (:meth:`~drivers.sim.motors.NxtMotorModel.advance_later`), which runs it before
+    its state is next used: the same floats as the kernel's own last step.
 
     Args:
         motor_map: joints ↔ ports, gears, limits and home pose.
