@@ -29,6 +29,7 @@ FloatArray = NDArray[np.float64]
 _empty = np.empty  # (float64 by default) one global look-up on the exchange's path
 # The native float64 dtype: arrays of it give Python floats from tolist().
 _FLOAT64 = np.dtype(np.float64)
+_CONNECTED = LinkState.CONNECTED  # (an enum member's look-up costs more than the test)
 
 # Centre of the Falcon's usable workspace in its own frame (libnifalcon's z is the
 # distance out from the body; 0.125 m is the middle of the grip's travel).
@@ -383,7 +384,7 @@ class SimFalcon:
             SimFalconError: ``force_n`` is not (3,), or ``now_s`` is not finite or goes
                 backwards; nothing is changed.
         """
-        if self.info.state is not LinkState.CONNECTED:
+        if self.info.state is not _CONNECTED:
             raise DeviceError("simulated Falcon is not open: call open() first")
         if type(force_n) is np.ndarray and force_n.dtype is _FLOAT64 and force_n.shape == (3,):
             a, b, c = force_n.tolist()  # the hot path: Python floats in one call
