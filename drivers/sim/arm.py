@@ -64,9 +64,13 @@ class SimArm:
 
     The events (tacho samples, servo ticks, delayed commands) and the motors
     between them run in one compiled call per :meth:`read` / :meth:`set_target`
-    (:func:`drivers.sim.motor_kernels.advance_arm`); its servo law is the compiled
-    function :class:`drivers.nxt.servo.JointServo` calls, so the two agree float for
-    float (tests/drivers/test_sim_arm.py also holds both to the law's earlier Python form).
+    (:func:`drivers.sim.motor_kernels.advance_arm`) that has an event due; its servo
+    law is the compiled function :class:`drivers.nxt.servo.JointServo` calls, so the
+    two agree float for float (tests/drivers/test_sim_arm.py also holds both to the
+    law's earlier Python form). A call with no event due (most of them: the link has
+    three per servo cycle) only hands the motors' advance to the model
+    (:meth:`~drivers.sim.motors.NxtMotorModel.advance_later`), which runs it before
+    its state is next used: the same floats as the kernel's own last step.
 
     Args:
         motor_map: joints ↔ ports, gears, limits and home pose.
@@ -94,6 +98,8 @@ class SimArm:
         )
         self._t0: float | None = None
         self._read_seq = 0
+        # The kernel's next event, seconds: before it, a call only moves the motors on.
+        self._next_event_s = -math.inf
         self._build_state()
         # Compile (or load from numba's cache) now: nothing is due before +inf.
         self._run_kernel(self.model.t_s)
@@ -121,6 +127,9 @@ class SimArm:
         self._af, self._ai, self._jf, self._ji = af, ai, jf, ji
         self._qt = np.zeros(cap, dtype=np.float64)
         self._qc = np.zeros((cap, 3, sk.COMMAND.size), dtype=np.int64)
+        # Views of the rows the per-call methods read and write (no layout look-ups).
+        self._latest_q = jf[mk.JOINT_F.latest_q]
+        self._target_q = jf[mk.JOINT_F.target_q]
 
     # ------------------------------------------------------------ ArmDevice
 
@@ -144,19 +153,18 @@ class SimArm:
         """Advance to ``now_s``, then set the target (3,), radians; the next tick uses it."""
         q = _checked_target(q_rad)
         self._advance_to(now_s)
-        self._jf[mk.JOINT_F.target_q] = q
-        self._ai[mk.ARM_I.has_target] = 1
-        self._ai[mk.ARM_I.braked] = 0
+        self._target_q[...] = q
+        ai = self._ai
+        ai[_HAS_TARGET] = 1
+        ai[_BRAKED] = 0
 
     def read(self, now_s: float) -> ArmReading:
         """Advance to ``now_s``; return the angles the host last received (one latency old)."""
         self._advance_to(now_s)
-        seq = int(self._ai[mk.ARM_I.latest_seq])
+        seq: int = self._ai.item(_LATEST_SEQ)
         fresh = seq != self._read_seq
         self._read_seq = seq
-        return ArmReading(
-            self._jf[mk.JOINT_F.latest_q].copy(), float(self._af[mk.ARM_F.t_latest]), fresh
-        )
+        return ArmReading(self._latest_q.copy(), self._af.item(_T_LATEST), fresh)
 
     def brake(self) -> None:
         """Brake every motor from the next tick on, holding where the arm is."""
@@ -184,13 +192,23 @@ class SimArm:
             af[mk.ARM_F.t_tick] = t_tick
             ai[mk.ARM_I.sample_pending] = 1
             ai[mk.ARM_I.tick] = 1
-        if now_s <= model.t_s:
+            self._next_event_s = -math.inf  # events are scheduled now: ask the kernel
+        t_model = float(model.t_s)
+        if now_s <= t_model:
             return  # time never runs backwards; an older now_s changes nothing
+        if now_s < self._next_event_s:
+            # No event is due by now_s: all the kernel would do is move the motors on by
+            # now_s - t_model (its last step), which the model does before anyone looks.
+            model.refresh_params()
+            dt = float(now_s) - t_model
+            model.advance_later(dt)
+            model.t_s = t_model + dt
+            return
         self._run_kernel(now_s)
 
     def _run_kernel(self, now_s: float) -> None:
         model = self.model
-        model.sync_params()
+        model.refresh_params()
         mf, mi, mp = model.kernel_arrays()
         t_s, status = mk.advance_arm(
             mf, mi, mp, self._af, self._ai, self._jf, self._ji, self._qt, self._qc,
@@ -200,6 +218,17 @@ class SimArm:
         model.states_changed()
         if status != mk.ARM_OK:  # pragma: no cover - the capacity covers the latency
             raise RuntimeError(f"command queue: more than {self._qt.shape[0]} commands in flight")
+        self._next_event_s = self._next_event()
+
+    def _next_event(self) -> float:
+        """When the kernel's next event is due, seconds (its own choice of the earliest)."""
+        af, ai = self._af, self._ai
+        t = af.item(_T_TICK)
+        if ai.item(_SAMPLE_PENDING) != 0:
+            t = min(t, af.item(_T_SAMPLE))
+        if ai.item(_QUEUE_LEN) > 0:
+            t = min(t, self._qt.item(ai.item(_QUEUE_HEAD)))
+        return t
 
     def _counts(self) -> list[int]:
         return [
@@ -208,10 +237,25 @@ class SimArm:
         ]
 
 
+# Offsets of the arm's flags and times that the per-call methods use.
+_HAS_TARGET = mk.ARM_I.has_target
+_BRAKED = mk.ARM_I.braked
+_LATEST_SEQ = mk.ARM_I.latest_seq
+_T_LATEST = mk.ARM_F.t_latest
+_T_TICK = mk.ARM_F.t_tick
+_T_SAMPLE = mk.ARM_F.t_sample
+_SAMPLE_PENDING = mk.ARM_I.sample_pending
+_QUEUE_LEN = mk.ARM_I.queue_len
+_QUEUE_HEAD = mk.ARM_I.queue_head
+# The native float64 dtype (any other, such as a byte-swapped one, takes check_target).
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _checked_target(q_rad: FloatArray) -> FloatArray:
-    """:func:`drivers.nxt.servo.check_target`, with a short path for a finite (3,) float64 array."""
-    if type(q_rad) is np.ndarray and q_rad.shape == (3,) and q_rad.dtype == np.float64:
+    """:func:`drivers.nxt.servo.check_target`, with a short path for a finite (3,) float64
+    array (returned as it is: the caller only copies its values)."""
+    if type(q_rad) is np.ndarray and q_rad.dtype is _FLOAT64 and q_rad.shape == (3,):
         a, b, c = q_rad.tolist()
         if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
-            return q_rad.copy()
+            return q_rad
     return check_target(q_rad)

@@ -26,6 +26,11 @@ from drivers.sim.person import OperatorModel
 
 FloatArray = NDArray[np.float64]
 
+_empty = np.empty  # (float64 by default) one global look-up on the exchange's path
+# The native float64 dtype: arrays of it give Python floats from tolist().
+_FLOAT64 = np.dtype(np.float64)
+_CONNECTED = LinkState.CONNECTED  # (an enum member's look-up costs more than the test)
+
 # Centre of the Falcon's usable workspace in its own frame (libnifalcon's z is the
 # distance out from the body; 0.125 m is the middle of the grip's travel).
 FALCON_CENTRE_IN_DEVICE = (0.0, 0.0, 0.125)
@@ -178,6 +183,45 @@ class ScriptedHand:
         self._x = x
         return np.array(x, dtype=np.float64)
 
+    def position_floats(self) -> tuple[float, float, float]:
+        """:attr:`position_in_device` as three floats (no array)."""
+        return self._x
+
+    def step_constrained(
+        self,
+        steps: int,
+        dt_s: float,
+        lo_in_device: tuple[float, float, float],
+        hi_in_device: tuple[float, float, float],
+    ) -> int:
+        """``steps`` times :meth:`step` by ``dt_s`` then :meth:`constrain` to the box, in
+        floats (the simulated Falcon's per-exchange path: no array per step).
+
+        Returns:
+            How many of the steps ended outside the box (and were clipped).
+        """
+        clips = 0
+        lo0, lo1, lo2 = lo_in_device
+        hi0, hi1, hi2 = hi_in_device
+        for _ in range(steps):
+            x = self._evaluate(self.t_s + dt_s)
+            self.t_s += dt_s
+            a, b, c = x
+            # constrain()'s min(max(v, lo), hi), spelled as the comparisons the builtins
+            # make (max keeps v unless lo > v; min keeps it unless hi < it): same floats.
+            a = lo0 if lo0 > a else a
+            a = hi0 if hi0 < a else a
+            b = lo1 if lo1 > b else b
+            b = hi1 if hi1 < b else b
+            c = lo2 if lo2 > c else c
+            c = hi2 if hi2 < c else c
+            if a == x[0] and b == x[1] and c == x[2]:
+                self._x = x
+            else:
+                self._x = (a, b, c)
+                clips += 1
+        return clips
+
     def constrain(self, lo_in_device: Sequence[float], hi_in_device: Sequence[float]) -> bool:
         """Clip the scripted position to the box; True if it was outside."""
         x = self._x
@@ -292,6 +336,10 @@ class SimFalcon:
         self._max_steps = math.floor(self.max_gap_s / self.substep_s + 1e-9)
         # The hand when it is an operator model (its compiled fast path), else None.
         self._operator: OperatorModel | None = None
+        # The hand when it is exactly a ScriptedHand (its float path), else None.
+        self._scripted: ScriptedHand | None = None
+        # The scripted hand's position as its last clipped step (here) left it, or None.
+        self._inside_x: tuple[float, float, float] | None = None
         self._last_now_s: float | None = None
         if hand is not None:
             self.attach_operator(hand)
@@ -336,11 +384,14 @@ class SimFalcon:
             SimFalconError: ``force_n`` is not (3,), or ``now_s`` is not finite or goes
                 backwards; nothing is changed.
         """
-        if self.info.state is not LinkState.CONNECTED:
+        if self.info.state is not _CONNECTED:
             raise DeviceError("simulated Falcon is not open: call open() first")
-        if type(force_n) is np.ndarray and force_n.shape == (3,):
-            c = force_n.tolist()  # the hot path: one call, no intermediate array
-            f = (float(c[0]), float(c[1]), float(c[2]))
+        if type(force_n) is np.ndarray and force_n.dtype is _FLOAT64 and force_n.shape == (3,):
+            a, b, c = force_n.tolist()  # the hot path: Python floats in one call
+            f = (a, b, c)
+        elif type(force_n) is np.ndarray and force_n.shape == (3,):
+            c3 = force_n.tolist()
+            f = (float(c3[0]), float(c3[1]), float(c3[2]))
         else:
             f = _floats3(force_n, "force_n")
         if not math.isfinite(now_s):
@@ -370,17 +421,34 @@ class SimFalcon:
             # Integer step counts on a fixed grid: no drift from summing floats, and the
             # same trajectory whatever the spacing of the calls.
             target = math.floor((now - t0) / self.substep_s + 1e-9)
+            n = target - self._steps_done
             op = self._operator
-            if op is not None and target - self._steps_done <= self._max_steps:
+            if op is not None and n <= self._max_steps:
                 # The hot path (no pause to skip): force and tip are validated float
                 # tuples; the operator's kernel writes the clipped grip position.
                 position = np.empty(3)
                 self.clip_count += op.step_validated(
-                    target - self._steps_done, self.substep_s, self._force_n,
+                    n, self.substep_s, self._force_n,
                     self._tip_in_device, self._lo_t, self._hi_t, position,
                 )  # fmt: skip
                 if target > self._steps_done:
                     self._steps_done = target
+            elif n <= self._max_steps and (scripted := self._scripted) is not None:
+                # The demo's hot path: the scripted hand steps in floats.
+                if n > 0:
+                    self.clip_count += scripted.step_constrained(
+                        n, self.substep_s, self._lo_t, self._hi_t
+                    )
+                    self._steps_done = target
+                    self._inside_x = scripted.position_floats()
+                x = scripted.position_floats()
+                if x is self._inside_x:
+                    # What the clipped step left (nothing moved the hand since): inside
+                    # the box already, and clipping it again would give the same floats.
+                    position = _empty(3)
+                    position[0], position[1], position[2] = x
+                else:
+                    position = self._clipped(x)
             else:
                 position = self._advance_to(now)
             if last is not None and now > last:
@@ -469,6 +537,9 @@ class SimFalcon:
             self._rest_m = self._hand.position_in_device
         self._hand = hand
         self._operator = hand if isinstance(hand, OperatorModel) else None
+        # Not a subclass: one that overrides step or constrain takes the generic path.
+        self._scripted = hand if type(hand) is ScriptedHand else None
+        self._inside_x = None
 
     @property
     def hand(self) -> Hand | None:
@@ -494,22 +565,33 @@ class SimFalcon:
     def position_in_device(self) -> FloatArray:
         """(3,) grip position now, clipped to the workspace, device frame, metres."""
         hand = self._hand
-        if isinstance(hand, OperatorModel):
-            x: Sequence[float] = hand.position_vec3
+        scripted = self._scripted
+        if scripted is not None:
+            x: Sequence[float] = scripted.position_floats()
+        elif isinstance(hand, OperatorModel):
+            x = hand.position_vec3
         else:
             x = np.asarray(
                 hand.position_in_device if hand is not None else self._rest_m, dtype=np.float64
             ).tolist()
-        # Plain floats: np.clip costs more than the rest of an exchange.
-        lo, hi = self._lo_t, self._hi_t
-        return np.array(
-            [
-                min(max(float(x[0]), lo[0]), hi[0]),
-                min(max(float(x[1]), lo[1]), hi[1]),
-                min(max(float(x[2]), lo[2]), hi[2]),
-            ],
-            dtype=np.float64,
-        )
+        return self._clipped(x)
+
+    def _clipped(self, x: Sequence[float]) -> FloatArray:
+        """(3,) ``x`` clipped to the workspace, as a new array."""
+        # Plain floats: np.clip costs more than the rest of an exchange. Each axis is
+        # min(max(v, lo), hi) spelled as the comparisons the builtins make (max keeps v
+        # unless lo > v, min keeps it unless hi < it): the same floats, fewer calls.
+        lo0, lo1, lo2 = self._lo_t
+        hi0, hi1, hi2 = self._hi_t
+        a, b, c = float(x[0]), float(x[1]), float(x[2])
+        a = lo0 if lo0 > a else a
+        b = lo1 if lo1 > b else b
+        c = lo2 if lo2 > c else c
+        out = _empty(3)  # filled element by element: cheaper than np.array of a list
+        out[0] = hi0 if hi0 < a else a
+        out[1] = hi1 if hi1 < b else b
+        out[2] = hi2 if hi2 < c else c
+        return out
 
     @property
     def force_n(self) -> FloatArray:
@@ -564,6 +646,14 @@ class SimFalcon:
             )  # fmt: skip
             self._steps_done = max(target, self._steps_done)
             return position
+        scripted = self._scripted
+        if scripted is not None:
+            if n > 0:
+                self.clip_count += scripted.step_constrained(
+                    n, self.substep_s, self._lo_t, self._hi_t
+                )
+            self._steps_done = max(target, self._steps_done)
+            return None
         hand = self._hand
         for _ in range(max(n, 0)):
             if hand is not None:
