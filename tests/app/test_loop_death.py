@@ -16,6 +16,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -130,6 +131,73 @@ def test_sigkill_of_the_loop_faults_zeroes_the_force_brakes_and_reset_restarts(
         _wait_for_force(twin, host)  # the fresh loop drives the Falcon again
     finally:
         lp.stop()
+
+
+class _DyingProcess:
+    """A loop process's stand-in whose exit status comes only when the test says so: its
+    pipes are closed first, as a killed process's are a moment before the kernel can
+    report how it ended."""
+
+    def __init__(self) -> None:
+        self._sentinel_r, self._sentinel_w = os.pipe()
+        self.sentinel = self._sentinel_r
+        self.exitcode: int | None = None
+        self._exited = threading.Event()
+
+    def close_pipes(self) -> None:
+        os.close(self._sentinel_w)
+
+    def exit(self, code: int) -> None:
+        self.exitcode = code
+        self._exited.set()
+
+    def join(self, timeout: float | None = None) -> None:
+        self._exited.wait(timeout)
+
+    def is_alive(self) -> bool:
+        return self.exitcode is None
+
+
+def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
+    """Between the dead process's pipes closing and its exit status there is a moment
+    (under load, milliseconds): the console is faulted at once, and what it says then
+    already names the signal instead of a bare 'died'."""
+    import multiprocessing
+
+    lp = LoopProcess({"falcon": "sim", "arm": "sim"})
+    proc = _DyingProcess()
+    evt_parent, evt_child = multiprocessing.Pipe(duplex=False)
+    lp._evt_parent, lp._proc, lp._ready = evt_parent, proc, True
+    reader = threading.Thread(target=lp._read_events, daemon=True)
+    reader.start()
+    got: dict[str, Any] = {}
+    readers = [
+        threading.Thread(target=lambda: got.update(snapshot=lp.snapshot())),
+        threading.Thread(target=lambda: got.update(died=lp.died)),
+        threading.Thread(target=lambda: got.update(estop=lp.estop())),
+    ]
+    try:
+        evt_child.close()
+        proc.close_pipes()
+        assert lp.wait_died(10.0) is not None, "the death went unnoticed"
+        assert lp.available and not lp.alive  # faulted, not 'not running'
+        for t in readers:
+            t.start()
+        time.sleep(0.05)  # the readers ask while the exit status is still unknown
+        assert got == {}, "a reason was handed out before the process's exit status was known"
+        proc.exit(-signal.SIGKILL)
+        for t in readers:
+            t.join(10.0)
+        assert "killed by SIGKILL" in got["snapshot"]["fault"], got
+        assert got["snapshot"]["status"] == "faulted"
+        assert "killed by SIGKILL" in got["snapshot"]["fault_log"][-1]["reason"]
+        assert got["died"] == got["snapshot"]["fault"] == got["estop"]["fault"]
+        assert lp.wait_secured(10.0)
+    finally:
+        proc.exit(-signal.SIGKILL)
+        reader.join(10.0)
+        evt_parent.close()
+        os.close(proc.sentinel)
 
 
 PARENT = textwrap.dedent(

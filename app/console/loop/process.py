@@ -102,6 +102,12 @@ def _exit_reason(exitcode: int | None) -> str:
     return f"exited with status {exitcode}"
 
 
+#: Seconds a death's reason waits for the dead loop process's exit status. Its pipes
+#: close a moment before the kernel can say how it ended (~0.2 ms, ~10 ms under load
+#: on two cores); until then the reason handed out would lack the signal.
+EXIT_STATUS_WAIT_S = 0.5
+
+
 #: Housekeeping (a snapshot, a command) starts only with at least this much time left
 #: before the next tick's deadline, seconds: a snapshot costs ~0.1 ms, more under load.
 HOUSEKEEPING_S = 4e-4
@@ -371,6 +377,7 @@ class LoopProcess:
         self._snapshots_seen = 0
         self._stopping = False
         self._death = ""
+        self._death_pending = False  # died, its exit status (the reason's end) not yet known
         self._death_notes: list[str] = []
         self._death_t: float | None = None
         self._launched_t: float | None = None
@@ -461,6 +468,7 @@ class LoopProcess:
             raise LoopUnavailableError(f"control loop failed to start: {reason}")
         with self._cond:  # a fault for a death before this start ends here
             self._death = ""
+            self._death_pending = False
             self._death_notes = []
             self._death_t = None
 
@@ -548,6 +556,14 @@ class LoopProcess:
     @property
     def died(self) -> str:
         """Why the loop process died unasked ('' while it runs or after a clean stop)."""
+        with self._cond:
+            return self._death_reason()
+
+    def _death_reason(self) -> str:
+        """:attr:`died`, with the lock held: just after the death is noticed, waits for
+        the exit status (at most about :data:`EXIT_STATUS_WAIT_S`), so that every reason
+        handed out says how the process ended (``killed by SIGKILL``)."""
+        self._cond.wait_for(lambda: not self._death_pending, 2 * EXIT_STATUS_WAIT_S)
         return self._death
 
     @property
@@ -610,23 +626,27 @@ class LoopProcess:
                     self._fatal = msg[1]
                 self._cond.notify_all()
         with self._cond:
-            was_ready = self._ready
+            died = self._ready and not self._stopping
             self._ready = False
             self._eof = True
+            if died:  # faulted at once (never 'not running' in between); why follows
+                self._death = "control loop process died"
+                self._death_pending = True
+                self._death_t = time.monotonic()
             self._cond.notify_all()
-        if was_ready and not self._stopping:
+        if died:
             self._on_death(proc)
 
     def _on_death(self, proc: Any) -> None:
-        """The loop process died unasked: fault at once, then make the devices safe."""
-        with self._cond:  # faulted at once; the exit status follows when it is known
-            self._death = "control loop process died"
-            self._death_t = time.monotonic()
-            self._cond.notify_all()
-        proc.join(0.5)
+        """The loop process died unasked (already faulted): say how, make the devices safe."""
+        # The pipes closed a moment before the kernel has the exit status; readers of
+        # the reason wait meanwhile (see _death_reason).
+        proc.join(EXIT_STATUS_WAIT_S)
         reason = f"control loop process died ({_exit_reason(proc.exitcode)})"
         with self._cond:
             self._death = reason
+            self._death_pending = False
+            self._cond.notify_all()
         log.error("%s; zeroing the haptic force and braking the arm", reason)
         notes = secure_after_loop_death(self.options)
         for note in notes:
@@ -652,11 +672,12 @@ class LoopProcess:
 
     def _faulted_snapshot(self) -> dict[str, Any]:
         """The latest state, marked faulted with the death's reason (force zero)."""
+        reason = self._death_reason()
         snap = dict(self._snapshot)
-        entry = {"t_s": snap.get("t_s", 0.0), "reason": self._death}
+        entry = {"t_s": snap.get("t_s", 0.0), "reason": reason}
         snap.update(
             status="faulted",
-            fault=self._death,
+            fault=reason,
             fault_t_s=snap.get("t_s", 0.0),
             fault_log=[*snap.get("fault_log", []), entry],
             device_force=[0.0, 0.0, 0.0],
@@ -760,7 +781,7 @@ class LoopProcess:
     def estop(self) -> Any:
         """Stop now; while starting, latched: the loop's first tick is already stopped."""
         if self._death:
-            return {"status": "faulted", "fault": self._death}  # nothing left running to stop
+            return {"status": "faulted", "fault": self.died}  # nothing left running to stop
         with self._send_lock:
             if self.starting:
                 if not self._estop_latched:
@@ -817,7 +838,7 @@ class LoopProcess:
             LoopUnavailableError: it failed to start; the loop stays faulted, saying why.
         """
         with self._send_lock:
-            death = self._death
+            death = self.died
             if not death:
                 return  # another caller restarted it meanwhile
             # The fresh process starts from the edits in force, not the start-up files.
