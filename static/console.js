@@ -244,10 +244,23 @@ function editedDoc(mutate) {
   return doc;
 }
 
+// Bumped when the page sends a rule-base change and again when it is answered: a
+// GET /api/rules that overlapped one may predate it, and is dropped (see loadRules).
+let rulesEdits = 0;
+
+async function sendRules(method, path, body, raw = false) {
+  rulesEdits += 1;
+  try {
+    return await api(method, path, body, raw);
+  } finally {
+    rulesEdits += 1;
+  }
+}
+
 async function putRules(rules, record = true) {
   const before = state.rules;
   try {
-    state.rules = await api("PUT", "/api/rules", rules);
+    state.rules = await sendRules("PUT", "/api/rules", rules);
     if (record && before) {
       history.undo.push(before);
       if (history.undo.length > history.max) history.undo.shift();
@@ -256,7 +269,7 @@ async function putRules(rules, record = true) {
     renderRules();
     return true;
   } catch (e) {
-    await loadRules();  // back to what the server has
+    await loadRules(true);  // back to what the server has, inputs too
     return false;
   }
 }
@@ -669,11 +682,19 @@ function renderRules() {
   renderViewer(true);
 }
 
-async function loadRules() {
+/** Re-read the server's rule base. Redrawn only when it differs from the one shown
+ * (``redraw``: always, to put back the inputs of a refused edit): the stream announces
+ * the page's own edits too, and redrawing then would replace an input being typed in. */
+async function loadRules(redraw = false) {
+  const edits = rulesEdits;
+  let rules;
   try {
-    state.rules = await api("GET", "/api/rules");
-    renderRules();
-  } catch (e) { /* shown */ }
+    rules = await api("GET", "/api/rules");
+  } catch (e) { return; /* shown */ }
+  if (edits !== rulesEdits) return;  // an edit went out meanwhile: its answer is newer
+  if (!redraw && state.rules && JSON.stringify(rules) === JSON.stringify(state.rules)) return;
+  state.rules = rules;
+  renderRules();
 }
 
 function download(name, text, type) {
@@ -694,7 +715,7 @@ function initRuleFiles() {
   $("reset-rules").addEventListener("click", async () => {
     const before = state.rules;
     try {
-      state.rules = await api("POST", "/api/rules/reset");
+      state.rules = await sendRules("POST", "/api/rules/reset");
       if (before) { history.undo.push(before); history.redo = []; }
       renderRules(); showMessage("Table I restored", true);
     } catch (e) { /* shown */ }
@@ -724,11 +745,11 @@ function initRuleFiles() {
     const before = state.rules;
     try {
       if (f.name.toLowerCase().endsWith(".fis")) {
-        state.rules = await api("PUT", "/api/rules/fis", text, true);
+        state.rules = await sendRules("PUT", "/api/rules/fis", text, true);
       } else {
         let data;
         try { data = JSON.parse(text); } catch (e) { showMessage(`Refused (nothing changed): ${f.name}: not JSON (${e.message})`); return; }
-        state.rules = await api("PUT", "/api/rules", data);
+        state.rules = await sendRules("PUT", "/api/rules", data);
       }
       if (before) { history.undo.push(before); history.redo = []; }
       renderRules();

@@ -484,6 +484,82 @@ def test_undo_redo_diff_and_the_cost_limit(base_url: str) -> None:
     api.close()
 
 
+#: The page's state stream, held back while the test says so (as a loaded machine
+#: delays it) and handed on in order once released.
+HELD_STREAM = """
+const Native = window.WebSocket;
+const held = [];
+window.testStream = {
+  held: false,
+  release() { this.held = false; held.splice(0).forEach((f) => f()); },
+};
+window.WebSocket = class extends Native {
+  set onmessage(handler) {
+    super.onmessage = (ev) => {
+      if (window.testStream.held) held.push(() => handler(ev)); else handler(ev);
+    };
+  }
+};
+"""
+
+
+def test_an_input_being_typed_in_survives_the_reload_after_the_pages_own_edit(
+    base_url: str,
+) -> None:
+    """The state stream announces the page's own edit (a new rules version) after the
+    edit's answer, later on a loaded machine; the rule base the page then re-reads is
+    the one it shows already, so the editor is not redrawn under the operator's hands
+    (a redrawn input loses what is being typed, or sends it unasked)."""
+    api = _api(base_url)
+    api.post("/api/rules/reset")
+    table1 = api.get("/api/rules").json()
+    cell = 'select[data-d="high"][data-v="high"]'
+    points = 'input[data-var="spread"][data-key="points"]'
+    with playwright_sync.sync_playwright() as p:
+        browser = launch(p)
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.route("**/viser/**", lambda route: route.abort())
+        page.add_init_script(HELD_STREAM)
+        page.goto(base_url + "/")
+        page.wait_for_function(
+            "document.getElementById('status').dataset.status === 'running'", timeout=60_000
+        )
+        version = api.get("/api/state").json()["rules_version"]
+        page.wait_for_function(  # the page has caught up with the server's rule base
+            "(v) => state.rulesVersion === v && state.rules && state.pending === 0",
+            arg=version,
+            timeout=60_000,
+        )
+        page.evaluate("window.testStream.held = true")
+        other = next(t for t in table1["spread"]["terms"] if t != table1["rules"]["high"]["high"])
+        page.select_option(cell, other)
+        page.wait_for_function("document.getElementById('diff').dataset.count === '1'")
+        new_version = wait_for(
+            lambda: (v := api.get("/api/state").json()["rules_version"]) != version and v
+        )
+        assert new_version, "the edit never reached the loop"
+        typed = str(int(table1["spread"]["points"]) + 1)
+        # The input as drawn now, marked to tell it from a redrawn one.
+        page.eval_on_selector(points, "(el) => { el.dataset.testMark = 'typed-in'; }")
+        page.fill(points, typed)  # typed, not yet committed
+        page.evaluate("window.testStream.release()")  # the edit is announced now
+        page.wait_for_function(  # the announcement came, and its reload is answered
+            "(v) => state.rulesVersion >= v && state.pending === 0",
+            arg=new_version,
+            timeout=60_000,
+        )
+        assert page.get_attribute(points, "data-test-mark") == "typed-in", "the editor was redrawn"
+        assert page.input_value(points) == typed
+        # Nothing was sent meanwhile (a redrawn input can send what was being typed).
+        assert api.get("/api/rules").json()["spread"]["points"] == table1["spread"]["points"]
+        assert page.input_value(cell) == other
+        browser.close()
+    assert errors == []
+    api.post("/api/rules/reset")
+
+
 def test_space_bar_is_the_emergency_stop(base_url: str) -> None:
     api = _api(base_url)
     with playwright_sync.sync_playwright() as p:
