@@ -6,10 +6,13 @@ ticked on simulated time (no scheduler, no clock): what one tick may do.
 
 from __future__ import annotations
 
-import gc
+import json
 import logging
-import tracemalloc
+import subprocess
+import sys
+import textwrap
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -19,6 +22,7 @@ from core.geometry import Scene
 from core.step import Controller
 
 PERIOD_S = 1e-3
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -94,33 +98,77 @@ def test_a_tick_queries_at_most_one_component(
     assert sum(per_tick) > 20  # the hand moves the arm: components were queried
 
 
-def test_warmed_ticks_hold_no_memory_and_make_no_garbage(engine: Engine) -> None:
+#: The measurement, in a fresh interpreter of its own: the collector's count and
+#: tracemalloc are process-wide, and the compiled kernels release the GIL, so in the
+#: test process any thread an earlier test left behind (a Dask client's IO loop, a
+#: server's) runs during the ticks and its objects would be counted as theirs. The
+#: loop's engine runs in a process of its own in the console too.
+MEASURE = textwrap.dedent(
+    """
+    import gc, json, sys, threading, tracemalloc
+    from app.console.loop.engine import Engine
+    from app.console.settings import Settings
+    from core.geometry import Scene
+
+    PERIOD_S = 1e-3
+    e = Engine(Settings(viser=False).loop_options())
+    t_s = PERIOD_S
+    e.tick(t_s, PERIOD_S)  # the first tick queries every component (warm-up)
+
+    def run(n):
+        global t_s
+        for _ in range(n):
+            t_s += PERIOD_S
+            e.tick(t_s, PERIOD_S)
+            e.after_tick(t_s, 1e-5, 0.0)
+
+    run(1500)
+    # A scene swap and a reset, as the test before this one does to the shared engine.
+    e.apply("set_scene", Scene.builtin("corridor").to_dict())
+    run(500)
+    e.apply("estop", None)
+    run(10)
+    e.apply("reset", None)
+    run(500)
+    gc.collect()
+    gc.disable()
+    tracemalloc.start()
+    run(500)
+    held_0 = tracemalloc.get_traced_memory()[0]
+    objects_0 = gc.get_count()[0]
+    run(2000)
+    held_1 = tracemalloc.get_traced_memory()[0]
+    objects_1 = gc.get_count()[0]
+    tracemalloc.stop()
+    out = {
+        "held": held_1 - held_0,
+        "objects": objects_1 - objects_0,
+        "threads": [t.name for t in threading.enumerate()],
+        "status": e.status,
+    }
+    e.safe_stop()
+    print(json.dumps(out))
+    """
+)
+
+
+def test_warmed_ticks_hold_no_memory_and_make_no_garbage() -> None:
     """Nothing accumulates tick after tick: no memory held, no objects for the collector.
 
     (Each tick still makes short-lived objects, freed by reference counting within the
     tick; the loop process runs the cyclic collector only between ticks.)
     """
-    ticks = Ticks(engine)
-    ticks.run(500)
-    gc.collect()
-    was_enabled = gc.isenabled()
-    gc.disable()
-    tracemalloc.start()
-    try:
-        ticks.run(500)
-        held_0 = tracemalloc.get_traced_memory()[0]
-        objects_0 = gc.get_count()[0]
-        ticks.run(2000)
-        held_1 = tracemalloc.get_traced_memory()[0]
-        objects_1 = gc.get_count()[0]
-    finally:
-        tracemalloc.stop()
-        if was_enabled:
-            gc.enable()
+    done = subprocess.run(
+        [sys.executable, "-c", MEASURE], cwd=ROOT, capture_output=True, text=True, check=False
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    got = json.loads(done.stdout.strip().splitlines()[-1])
+    assert got["threads"] == ["MainThread"]  # only the ticks ran while measured
+    assert got["status"] == "running"
     # The latest step's record, pairs and cache replace the previous ones: their sizes
     # vary with the number of pairs near the arm (a few hundred bytes), nothing more.
-    assert held_1 - held_0 < 2048
-    assert objects_1 - objects_0 <= 2
+    assert got["held"] < 2048, got
+    assert got["objects"] <= 2, got
 
 
 def test_the_tick_path_logs_only_after_the_ticks_work(
