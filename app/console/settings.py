@@ -124,8 +124,8 @@ class Settings(BaseSettings):
             process, so that the server, the 3D view and a browser on the same machine
             cannot delay a tick; 0 leaves the normal scheduler. Needs privileges
             (root or CAP_SYS_NICE); without them the loop keeps ``loop_nice`` and says
-            so in the state. The loop sleeps every period, and Linux reserves 5 % of
-            each second for other tasks, so the machine stays usable.
+            so in the state. At real-time priority the loop sleeps at least 80 us of
+            every period, clear of Linux's real-time limit (95 % of each second).
         viser: start the viser 3D view (tests may turn it off).
         auth: ``auto`` (a token is required unless ``host`` is loopback), ``on`` (always
             required) or ``off`` (never; refused unless ``host`` is loopback). See

@@ -84,7 +84,7 @@ def test_settings_name_the_wait_fields() -> None:
 @given(st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=50), st.floats(0.0, 1.0))
 def test_quantile_is_numpys_linear_percentile(values: list[float], q: float) -> None:
     a = np.array(values)
-    assert _quantile(np.sort(a), q) == pytest.approx(np.percentile(a, 100.0 * q), abs=1e-9)
+    assert _quantile(np.sort(a), q) == np.quantile(a, q)
 
 
 def test_the_explanation_is_due_after_its_period_or_a_rule_edit() -> None:

@@ -232,7 +232,9 @@ def _quantile(ascending: FloatArray, q: float) -> float:
     lo = math.floor(pos)
     hi = min(lo + 1, ascending.shape[0] - 1)
     a, b = float(ascending[lo]), float(ascending[hi])
-    return a + (b - a) * (pos - lo)
+    t = pos - lo
+    # numpy's two-sided form: from the nearer end, so the same float as np.percentile.
+    return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
 
 
 @dataclass

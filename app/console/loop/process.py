@@ -58,6 +58,7 @@ from app.console.loop.engine import (
 )
 from app.console.loop.startup import compile_progress, describe, progress
 from app.console.loop.watchdogs import (
+    REALTIME_SLEEP_FLOOR_S,
     TickScheduler,
     WallClock,
     log,
@@ -274,7 +275,8 @@ def _run(
         changed = engine.status != status
         if not changed and snapshot_due and room and not forced and engine.explanation_due():
             # The fuzzy explanation (~0.2 ms) gets a slot of its own, the snapshot the
-            # next one: no single slot holds both (a change of status does not wait).
+            # next one (a change of status does not wait; a command's acknowledgement,
+            # rare, still builds both in its slot).
             engine.explanation()
         elif changed or (snapshot_due and room and not commands_turn):
             events.send(("snapshot", engine.snapshot()))
@@ -321,7 +323,9 @@ def wait_clock(options: Mapping[str, Any]) -> WallClock:
     nap_s = None
     if wait_mode(options) == "nap":
         nap_s = float(options.get("loop_nap_us", 100.0)) * 1e-6
-    return WallClock(spin_s, nap_s=nap_s, yield_spin=is_realtime())
+    realtime = is_realtime()
+    floor_s = REALTIME_SLEEP_FLOOR_S if realtime else 0.0
+    return WallClock(spin_s, nap_s=nap_s, yield_spin=realtime, floor_s=floor_s)
 
 
 class _Collector:

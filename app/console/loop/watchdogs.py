@@ -66,8 +66,14 @@ class WallClock:
       closer than ``spin_s`` to its end), then spin to the end. On a virtual machine a
       core that idles for most of each millisecond comes back with cold caches (the
       same tick's work measured ~1.5-2x slower after a 0.8 ms sleep than after a spin);
-      the short nap still gives the core to other tasks once a tick, and keeps a
-      real-time loop well inside Linux's real-time budget (95 % of each second).
+      the short nap still gives the core to other tasks once a tick.
+
+    ``floor_s``: the least part of every wait that is slept, whatever the two rules say
+    (cutting into the spun tail if it must). A real-time loop needs it: Linux stops a
+    real-time task that has run for 95 % of a second for the rest of that second
+    (``sched_rt_runtime_us``), ~50 ms in which no tick runs; a loop that never sleeps
+    (slack always under ``spin_s``, or a nap of 0) would get there. The loop process
+    passes :data:`REALTIME_SLEEP_FLOOR_S` at real-time priority.
 
     While it spins, a loop at real-time priority calls ``sched_yield`` each turn
     (``yield_spin``): that releases Python's lock for the process's other threads (an
@@ -80,16 +86,24 @@ class WallClock:
         spin_s: the part of each wait always spun, seconds, >= 0.
         nap_s: None, or the nap at the start of each wait, seconds, >= 0.
         yield_spin: call ``os.sched_yield`` on each turn of the spin.
+        floor_s: the least part of each wait slept, seconds, >= 0.
     """
 
     def __init__(
-        self, spin_s: float = 0.0, nap_s: float | None = None, yield_spin: bool = False
+        self,
+        spin_s: float = 0.0,
+        nap_s: float | None = None,
+        yield_spin: bool = False,
+        floor_s: float = 0.0,
     ) -> None:
         if not (math.isfinite(spin_s) and spin_s >= 0.0):
             raise ValueError(f"spin_s: must be finite and >= 0, got {spin_s!r}")
         if nap_s is not None and not (math.isfinite(nap_s) and nap_s >= 0.0):
             raise ValueError(f"nap_s: must be None or finite and >= 0, got {nap_s!r}")
+        if not (math.isfinite(floor_s) and floor_s >= 0.0):
+            raise ValueError(f"floor_s: must be finite and >= 0, got {floor_s!r}")
         self._t0 = time.perf_counter()
+        self.floor_s = float(floor_s)
         self.spin_s = float(spin_s)
         self.nap_s = None if nap_s is None else float(nap_s)
         self.yield_spin = bool(yield_spin) and hasattr(os, "sched_yield")
@@ -98,7 +112,7 @@ class WallClock:
         return time.perf_counter() - self._t0
 
     def sleep(self, dt_s: float) -> None:
-        part = sleep_part(dt_s, self.spin_s, self.nap_s)
+        part = sleep_part(dt_s, self.spin_s, self.nap_s, self.floor_s)
         if part >= dt_s:
             time.sleep(dt_s)
             return
@@ -113,17 +127,25 @@ class WallClock:
                 pass
 
 
-def sleep_part(dt_s: float, spin_s: float, nap_s: float | None) -> float:
+#: The least part of each wait a loop at real-time priority sleeps, seconds: 8 % of a
+#: 1 kHz period, so that it stays clear of Linux's real-time limit (95 % of a second).
+REALTIME_SLEEP_FLOOR_S = 8e-5
+
+
+def sleep_part(dt_s: float, spin_s: float, nap_s: float | None, floor_s: float = 0.0) -> float:
     """How much of a wait of ``dt_s`` seconds :class:`WallClock` sleeps (it spins the rest).
 
     ``nap_s`` None: all but the last ``spin_s`` (the whole wait when ``spin_s`` is 0);
-    else ``nap_s``, cut short so that at least ``spin_s`` is left to spin. Never negative.
+    else ``nap_s``, cut short so that at least ``spin_s`` is left to spin. Either way at
+    least ``floor_s`` (never more than the wait). Never negative.
     """
     if dt_s <= 0.0:
         return 0.0
     if nap_s is None:
-        return dt_s if spin_s <= 0.0 else max(0.0, dt_s - spin_s)
-    return max(0.0, min(nap_s, dt_s - spin_s))
+        part = dt_s if spin_s <= 0.0 else max(0.0, dt_s - spin_s)
+    else:
+        part = max(0.0, min(nap_s, dt_s - spin_s))
+    return min(dt_s, max(part, floor_s))
 
 
 class SimClock:
@@ -457,6 +479,7 @@ class Watchdogs:
 
 __all__ = [
     "CENTRE_BUTTON",
+    "REALTIME_SLEEP_FLOOR_S",
     "Clock",
     "SimClock",
     "TickScheduler",
