@@ -20,12 +20,15 @@ What is shown:
 * force arrows per component (eq. 5) and the total force (eq. 6) at the tip;
 * the task's centre line and area markers when the scene has them.
 
-Scene editing: each obstacle hangs under a transform gizmo (``/obstacles/<name>``,
-its mesh and field shell as children). Dragging one moves the obstacle in the page at
-once and sends the edited scene to the loop (:meth:`LoopProcess.set_scene`, at most
-:data:`EDIT_HZ` times a second, the latest pose winning); the loop swaps its
-collision world between two ticks and never stops. A scene set from elsewhere (the
-API, another page) is redrawn when the snapshot's ``scene_version`` moves.
+Scene editing: each obstacle is a frame (``/obstacles/<name>``, its mesh and field
+shell as children) with, while moving obstacles is on, a transform gizmo of its own
+(``/gizmos/<name>``). Dragging one moves the obstacle in the page at once and sends
+the edited scene to the loop (:meth:`LoopProcess.set_scene`, at most :data:`EDIT_HZ`
+times a second, the latest pose winning); the loop swaps its collision world between
+two ticks and never stops. A scene set from elsewhere (the
+API, another page) is redrawn when the snapshot's ``scene_version`` moves: every node
+of the old scene (obstacles, shells, gizmos, centre line, area markers and labels) goes
+and the new scene's are drawn.
 """
 
 from __future__ import annotations
@@ -158,7 +161,6 @@ class Scene3D:
         self._last_t = -1.0
         self._delta_f = math.nan
         self._shells: list[Any] = []
-        self._obstacle_nodes: list[Any] = []
         self.frames = 0
         self.gate: ViserGate | None = None
         """Admits only the console's relay to viser's port (set by :meth:`start`)."""
@@ -251,24 +253,7 @@ class Scene3D:
         self.ghost.update_cfg(q0)
         self.arm_poser = ArmPoser(self.urdf)
         self.ghost_poser = ArmPoser(self.ghost)
-        self._build_obstacles()
-        task = self.scene.task or {}
-        line = task.get("centerline")
-        if line is not None and len(line) >= 2:
-            pts = np.asarray(line, dtype=np.float64)
-            segs = np.stack([pts[:-1], pts[1:]], axis=1)
-            s.add_line_segments(
-                "/task/centerline",
-                segs,
-                colors=(40, 120, 255),
-                thickness=3.0,
-                thickness_units="screen",
-            )
-        for name, p in (task.get("areas") or {}).items():
-            pos = np.asarray(p, dtype=np.float64)
-            s.add_icosphere(f"/task/areas/{name}", radius=0.008, color=(40, 120, 255), position=pos)
-            # The label is the marker's child: its position is relative to the marker.
-            s.add_label(f"/task/areas/{name}/label", str(name), position=LABEL_OFFSET_M)
+        self._build_scene()
         # The components' field ellipsoids: one batched mesh (a unit sphere per component,
         # scaled per axis), so a frame sends at most its positions, radii and colours.
         import trimesh
@@ -312,15 +297,43 @@ class Scene3D:
             head_length=head_length_m,
         )
 
+    def _build_scene(self) -> None:
+        """Draw :attr:`scene` (obstacles, field shells at the next frame, task), in place
+        of whatever scene was drawn before: all of the old one's nodes go."""
+        self._build_obstacles()
+        self._build_task()
+
+    def _build_task(self) -> None:
+        """The task's centre line and area markers (each label its marker's child)."""
+        s = self.server.scene
+        s.remove_by_name("/task")  # the old scene's, children and all
+        task = self.scene.task or {}
+        line = task.get("centerline")
+        if line is not None and len(line) >= 2:
+            pts = np.asarray(line, dtype=np.float64)
+            segs = np.stack([pts[:-1], pts[1:]], axis=1)
+            s.add_line_segments(
+                "/task/centerline",
+                segs,
+                colors=(40, 120, 255),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        for name, p in (task.get("areas") or {}).items():
+            pos = np.asarray(p, dtype=np.float64)
+            s.add_icosphere(f"/task/areas/{name}", radius=0.008, color=(40, 120, 255), position=pos)
+            # The label is the marker's child: its position is relative to the marker.
+            s.add_label(f"/task/areas/{name}/label", str(name), position=LABEL_OFFSET_M)
+
     def _build_obstacles(self) -> None:
-        """Each obstacle: a gizmo at its pose, its mesh (local frame) as the gizmo's child."""
+        """Each obstacle: a frame at its pose, its mesh (local frame) as the frame's child
+        (and its gizmo, a separate node, while obstacles can be moved)."""
         import dataclasses
 
         s = self.server.scene
-        for node in self._obstacle_nodes:
-            with contextlib.suppress(Exception):
-                node.remove()
-        self._obstacle_nodes = []
+        # The old scene's frames, meshes and field shells, including any of an obstacle
+        # the new scene does not have.
+        s.remove_by_name("/obstacles")
         self._remove_gizmos()
         self._frames: dict[str, tuple[Any, dict[str, Any]]] = {}
         self._shells = []
@@ -342,7 +355,6 @@ class Scene3D:
                 np.asarray(mesh.faces, dtype=np.uint32),
                 color=_OBSTACLE_RGB,
             )
-            self._obstacle_nodes.append(frame)
             self._local_meshes.append(mesh)
         if self.editing:
             self._add_gizmos()
@@ -481,7 +493,7 @@ class Scene3D:
             scene = _Scene.from_dict(self.loop.scene())
             with self._build_lock, self.server.atomic():
                 self.scene = scene
-                self._build_obstacles()
+                self._build_scene()
 
     # ------------------------------------------------------------ live parts
 

@@ -289,6 +289,74 @@ def test_area_labels_sit_at_their_markers(console: ServerThread) -> None:
         assert np.allclose(label.position, LABEL_OFFSET_M)
 
 
+def _scene_nodes(scene3d: Any) -> set[str]:
+    """The scene-dependent nodes of the 3D view (viser's registry of live nodes)."""
+    names = set(scene3d.server.scene._handle_from_node_name)
+    return {n for n in names if n.startswith(("/obstacles/", "/task/", "/gizmos/"))}
+
+
+def _expected_nodes(scene: dict[str, Any], gizmos: bool) -> set[str]:
+    """The nodes a view of ``scene`` draws: per obstacle its frame, mesh and field shell
+    (and gizmo while obstacles can be moved); the task's centre line and area markers."""
+    names: set[str] = set()
+    for o in scene.get("obstacles", []):
+        names |= {f"/obstacles/{o['name']}", f"/obstacles/{o['name']}/mesh"}
+        names.add(f"/obstacles/{o['name']}/field")
+        if gizmos:
+            names.add(f"/gizmos/{o['name']}")
+    task = scene.get("task") or {}
+    if task.get("centerline") is not None and len(task["centerline"]) >= 2:
+        names.add("/task/centerline")
+    if task.get("areas"):
+        names.add("/task/areas")
+        for a in task["areas"]:
+            names |= {f"/task/areas/{a}", f"/task/areas/{a}/label"}
+    return names
+
+
+def test_a_scene_swap_redraws_every_part_of_the_view(console: ServerThread) -> None:
+    """After a scene is swapped in (the API here), the view holds the new scene's
+    obstacles, field shells, gizmos and task markers and nothing of the old one; swapped
+    back, it holds the first scene's parts again, each once, the labels at their markers."""
+    from app.console.scene3d import LABEL_OFFSET_M
+
+    api = _api(console.url)
+    app = console.server.config.app if console.server is not None else None
+    scene3d = app.state.scene3d
+    handles = scene3d.server.scene._handle_from_node_name
+
+    def differs(scene: dict[str, Any], gizmos: bool = False) -> set[str]:
+        """The nodes drawn but not wanted and wanted but not drawn, once the view followed."""
+        want = _expected_nodes(scene, gizmos)
+        wait_for(lambda: _scene_nodes(scene3d) == want)
+        return _scene_nodes(scene3d) ^ want
+
+    corridor = api.get("/api/scene").json()
+    assert corridor["name"] == "corridor" and corridor["task"]["areas"]
+    assert not (diff := differs(corridor)), f"the corridor's view: {sorted(diff)}"
+    first = {n: h for n, h in handles.items() if n in _scene_nodes(scene3d)}
+    scene3d.set_editing(True)
+    try:
+        for name in ("demo", "empty"):
+            assert api.put(f"/api/scene/builtin/{name}").status_code == 200
+            scene = api.get("/api/scene").json()
+            assert not (diff := differs(scene, gizmos=True)), f"the {name} view: {sorted(diff)}"
+            assert len(scene3d._shells) == len(scene["obstacles"])
+            assert not any(h._impl.removed for h in scene3d._shells)
+    finally:
+        scene3d.set_editing(False)
+        assert api.put("/api/scene/builtin/corridor").status_code == 200
+    assert not (diff := differs(corridor)), f"the corridor's view again: {sorted(diff)}"
+    again = {n: h for n, h in handles.items() if n in _scene_nodes(scene3d)}
+    assert set(again) == set(first)
+    # Drawn anew (the first scene's handles went with it), not left over.
+    assert all(again[n] is not first[n] for n in first)
+    assert len(scene3d._shells) == len(corridor["obstacles"])
+    for name, p in corridor["task"]["areas"].items():
+        assert np.allclose(handles[f"/task/areas/{name}"].position, p)
+        assert np.allclose(handles[f"/task/areas/{name}/label"].position, LABEL_OFFSET_M)
+
+
 def _open(p: Any, base_url: str, viser: bool = False) -> tuple[Any, Any, list[str]]:
     """A page on the console, its status running and its rule table drawn."""
     browser = launch(p)
