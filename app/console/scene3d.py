@@ -166,6 +166,9 @@ class Scene3D:
         """Admits only the console's relay to viser's port (set by :meth:`start`)."""
         self._sent: dict[Any, Any] = {}
         self.scene_version = -1
+        # The scene (its file form) the obstacles and task are drawn from: a swap to the
+        # same content is not drawn again (that would remove a gizmo mid-drag).
+        self._drawn: dict[str, Any] = scene.to_dict()
         self._own_versions: set[int] = set()
         self._edits: dict[str, tuple[FloatArray, FloatArray]] = {}
         self._edit_lock = threading.Lock()
@@ -419,12 +422,24 @@ class Scene3D:
         self._gizmos: dict[str, Any] = {}
 
     def _on_gizmo(self, name: str, frame: Any) -> Any:
+        """The callback of a gizmo's drag (its start, every pose, its end).
+
+        viser runs a plain callback in a thread pool, so the callbacks of one drag may
+        run out of order and side by side; viser sets the handle's pose before it hands
+        on each. Each callback takes the handle's pose as it is when it holds the lock
+        and moves the frame and queues the pose under that lock: whichever runs last
+        applies the drag's latest pose, not the one of the update that called it.
+        """
+
         def moved(event: Any) -> None:
             h = event.target
-            pose = (np.asarray(h.position, dtype=np.float64), np.asarray(h.wxyz, dtype=np.float64))
-            frame.position = tuple(float(v) for v in pose[0])
-            frame.wxyz = tuple(float(v) for v in pose[1])
             with self._edit_lock:
+                pose = (
+                    np.array(h.position, dtype=np.float64),
+                    np.array(h.wxyz, dtype=np.float64),
+                )
+                frame.position = tuple(float(v) for v in pose[0])
+                frame.wxyz = tuple(float(v) for v in pose[1])
                 self._edits[name] = pose
             self._edit_wake.set()
 
@@ -469,7 +484,10 @@ class Scene3D:
                     self.scene_version = version
                 from core.geometry import Scene as _Scene
 
-                self.scene = _Scene.from_dict(self.loop.scene())
+                # What was sent, not the loop's scene now: a swap from elsewhere may be
+                # in already, and it is drawn when its version is seen.
+                self.scene = _Scene.from_dict(data)
+                self._drawn = data  # the frames show it already (the gizmo moved them)
                 self.edits_sent += 1
                 self.last_edit_error = ""
             except Exception as exc:  # a refused pose leaves the loop's scene as it was
@@ -481,19 +499,36 @@ class Scene3D:
                 return
 
     def _follow_scene(self, version: int) -> None:
-        """A scene set elsewhere (API, another page): redraw its obstacles."""
+        """A scene set elsewhere (API, another page): redraw it.
+
+        The loop's snapshot that shows a swap's ``scene_version`` arrives a moment
+        before the swapped-in scene (which comes with the swap's acknowledgement), so
+        the scene is read after a round trip to the loop (a ping, acknowledged after
+        the swap was): it is that version's or a newer one, never the one it replaced.
+        The version counts as drawn only once its scene was read; a failed read is
+        tried again at the next frame. A scene the same as the one drawn is not drawn
+        again: the read for one version may already give the next one's scene.
+        """
         from core.geometry import Scene as _Scene
 
         if self._in_flight:
             return  # our own edit's answer is on its way; decide when it is in
-        self.scene_version = version
         if version in self._own_versions:
+            self.scene_version = version
             return
-        with contextlib.suppress(LoopUnavailableError, KeyError, ValueError):
-            scene = _Scene.from_dict(self.loop.scene())
-            with self._build_lock, self.server.atomic():
-                self.scene = scene
-                self._build_scene()
+        try:
+            self.loop.command("ping")
+            data = self.loop.scene()
+            scene = _Scene.from_dict(data)
+        except (LoopUnavailableError, KeyError, ValueError):
+            return
+        self.scene_version = version
+        if data == self._drawn:
+            return  # drawn already (the read after an earlier version's ping was this one)
+        with self._build_lock, self.server.atomic():
+            self.scene = scene
+            self._drawn = data
+            self._build_scene()
 
     # ------------------------------------------------------------ live parts
 
