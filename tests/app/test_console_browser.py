@@ -685,7 +685,12 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
     """A real drag in Chromium: the pointer presses on the obstacle's gizmo in the 3D view
     and lifts it; viser's client sends the new pose and the loop's scene follows. The arm
     is held still meanwhile (emergency stop: braked, the distances held); after the
-    reset the arm's nearest distance, within reach before, has grown with the lift."""
+    reset the arm's nearest distance, within reach before, has grown with the lift.
+
+    Waits on the events themselves, not on time: the press is repeated until the server
+    sees the drag start (the page may not have drawn the gizmo yet), and the drag's
+    result is read once its end is in and the loop's scene holds the gizmo's last pose
+    (not the first pose that differs, which may be one from the middle of the drag)."""
     from app.console.scene3d import GIZMO_SCALE_M
 
     api = _api(console.url)
@@ -717,6 +722,8 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
         with playwright_sync.sync_playwright() as p:
             browser = launch(p)
             page = browser.new_page(viewport={"width": 1280, "height": 900})
+            # This page's viser client, not one a page of an earlier test left behind.
+            earlier = set(scene3d.server.get_clients())
             page.goto(console.url + "/", wait_until="domcontentloaded", timeout=180_000)
             view = None
             deadline = time.monotonic() + 240.0
@@ -732,10 +739,20 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
                     view = boxes[0] if boxes else None
                 time.sleep(0.5)
             assert view is not None, "the 3D view did not draw"
-            assert wait_for(lambda: scene3d.server.get_clients(), 120.0)
-            client = next(iter(scene3d.server.get_clients().values()))
+            ours = wait_for(lambda: set(scene3d.server.get_clients()) - earlier, 120.0)
+            assert ours, "the page's viser client did not connect"
+            client = scene3d.server.get_clients()[min(ours)]
             assert wait_for(lambda: client.camera._state.update_timestamp != 0.0, 60.0)
             scene3d.set_editing(True)
+            gizmo = scene3d._gizmos["ball"]
+            # The drag as the server sees it: start (the press grabbed the gizmo), poses,
+            # end (every pose of the drag is in). In order: awaited on viser's event loop.
+            phases: list[str] = []
+
+            async def phase(event: Any) -> None:
+                phases.append(event.phase)
+
+            gizmo.on_update(phase)
             # Look at the ball from the front (-y), level, so its gizmo's z arrow is upright.
             at = np.asarray(ball_at)
             client.camera.up_direction = (0.0, 0.0, 1.0)
@@ -743,7 +760,6 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
             client.camera.look_at = tuple(at)
             client.camera.fov = 0.6
             assert wait_for(lambda: np.allclose(client.camera.look_at, at, atol=1e-4), 60.0)
-            time.sleep(2.0)  # drawn from there
             frame_box = page.evaluate(
                 "(() => { const r = document.getElementById('viser').getBoundingClientRect();"
                 " return [r.x, r.y]; })()"
@@ -752,23 +768,33 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
             before = api.get("/api/state").json()
             # On the z arrow, three quarters of the gizmo's size above its centre.
             x, y = _screen(client.camera, canvas, at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M]))
-            page.mouse.move(x, y)
-            page.mouse.down()
+            # Pressed until the gizmo is grabbed: the page may not have drawn it from this
+            # camera yet (a press that misses it grabs nothing and moves nothing).
+            grabbed = False
+            deadline = time.monotonic() + 120.0
+            while not grabbed and time.monotonic() < deadline:
+                seen = phases.count("start")
+                page.mouse.move(x, y)
+                page.mouse.down()
+                grabbed = bool(wait_for(lambda: phases.count("start") > seen, 10.0))  # noqa: B023
+                if not grabbed:
+                    page.mouse.up()
+            assert grabbed, f"the press never grabbed the gizmo: {phases}"
             page.mouse.move(x, y - 5)
             page.mouse.move(x, y - 300, steps=3)  # about 0.2 m up at this distance
             page.mouse.up()
+            # Settled: the drag's end is in, and the loop's scene holds its last pose.
             moved = wait_for(
                 lambda: (
-                    (q := api.get("/api/scene").json()["obstacles"][0]["position"])
-                    and np.linalg.norm(np.asarray(q) - at) > 0.01
+                    phases[-1:] == ["end"]
+                    and (q := api.get("/api/scene").json()["obstacles"][0]["position"])
+                    and np.allclose(q, gizmo.position, rtol=0.0, atol=1e-6)
                     and q
                 ),
                 60.0,
             )
             browser.close()
-        assert moved, (
-            f"the loop's scene did not follow the drag: {scene3d._gizmos['ball'].position}"
-        )
+        assert moved, f"the loop's scene did not follow the drag: {gizmo.position}, {phases}"
         assert np.allclose(scene3d._frames["ball"][0].position, moved, atol=1e-6)
         assert min(d for c in before["components"] for d in c["distance"]) < d_max - 1e-3
         assert np.asarray(moved)[2] > at[2] + 0.12, f"lifted by the drag: {moved}"
