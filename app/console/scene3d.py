@@ -46,6 +46,7 @@ import viser
 
 from app.assemble import load_scene_spec
 from app.console.loop import LoopProcess, LoopUnavailableError
+from app.console.loop.engine import validate_scene
 from app.console.settings import Settings
 from app.console.viser_gate import ViserGate
 from core.fields import threshold
@@ -467,36 +468,44 @@ class Scene3D:
             if not edits:
                 continue
             started = time.monotonic()
-            try:
-                data = copy.deepcopy(self.loop.scene())
-                for obs in data.get("obstacles", []):
-                    if obs.get("name") in edits:
-                        p, q = edits[obs["name"]]
-                        q = q / (np.linalg.norm(q) or 1.0)
-                        obs["position"] = [float(v) for v in p]
-                        obs.pop("rpy_deg", None)
-                        obs["quat_wxyz"] = [float(v) for v in q]
-                self._in_flight = True
-                self.loop.set_scene(data)
-                with contextlib.suppress(LoopUnavailableError, KeyError):
-                    version = int(self.loop.snapshot()["scene_version"])
-                    self._own_versions.add(version)
-                    self.scene_version = version
-                from core.geometry import Scene as _Scene
-
-                # What was sent, not the loop's scene now: a swap from elsewhere may be
-                # in already, and it is drawn when its version is seen.
-                self.scene = _Scene.from_dict(data)
-                self._drawn = data  # the frames show it already (the gizmo moved them)
-                self.edits_sent += 1
-                self.last_edit_error = ""
-            except Exception as exc:  # a refused pose leaves the loop's scene as it was
-                self.last_edit_error = str(exc)
-            finally:
-                self._in_flight = False
+            self._send_edits(edits)
             rest = period - (time.monotonic() - started)
             if rest > 0 and self._stop.wait(rest):
                 return
+
+    def _send_edits(self, edits: dict[str, tuple[FloatArray, FloatArray]]) -> None:
+        """The loop's scene with these obstacles' poses (name: position, wxyz), swapped in.
+
+        The swap's own version is the one the loop acknowledges (a snapshot read after
+        it may already show a swap from elsewhere, which must still be drawn).
+        """
+        from core.geometry import Scene as _Scene
+
+        try:
+            data = copy.deepcopy(self.loop.scene())
+            for obs in data.get("obstacles", []):
+                if obs.get("name") in edits:
+                    p, q = edits[obs["name"]]
+                    q = q / (np.linalg.norm(q) or 1.0)
+                    obs["position"] = [float(v) for v in p]
+                    obs.pop("rpy_deg", None)
+                    obs["quat_wxyz"] = [float(v) for v in q]
+            self._in_flight = True
+            validate_scene(data)  # named-field errors here, as LoopProcess.set_scene does
+            done = self.loop.command("set_scene", data)
+            version = int(done["scene_version"])
+            self._own_versions.add(version)
+            # What was sent, not the loop's scene now: a swap from elsewhere may be in
+            # already, and it is drawn when its version is seen.
+            self.scene = _Scene.from_dict(data)
+            self._drawn = data  # the frames show it already (the gizmo moved them)
+            self.scene_version = max(self.scene_version, version)
+            self.edits_sent += 1
+            self.last_edit_error = ""
+        except Exception as exc:  # a refused pose leaves the loop's scene as it was
+            self.last_edit_error = str(exc)
+        finally:
+            self._in_flight = False
 
     def _follow_scene(self, version: int) -> None:
         """A scene set elsewhere (API, another page): redraw it.

@@ -47,6 +47,7 @@ class SwappingLoop:
         self.version = 1
         self.t_s = 0.0
         self.commands: list[str] = []
+        self.then_elsewhere: dict[str, Any] | None = None
 
     def swap(self, scene: dict[str, Any]) -> None:
         self.version += 1
@@ -59,9 +60,22 @@ class SwappingLoop:
     def command(self, kind: str, payload: Any = None) -> dict[str, Any]:
         self.commands.append(kind)
         self.acknowledge()
+        if kind == "set_scene":
+            self.version += 1
+            self._scene = payload
+            version = self.version
+            if self.then_elsewhere is not None:  # another client's swap, right behind
+                self.swap(self.then_elsewhere)
+                self.acknowledge()
+                self.then_elsewhere = None
+            return {"scene_version": version}
         return {"status": "running"}
 
     def scene(self) -> dict[str, Any]:
+        return self._scene
+
+    def set_scene(self, data: dict[str, Any]) -> dict[str, Any]:
+        self.command("set_scene", data)
         return self._scene
 
     def snapshot(self) -> dict[str, Any]:
@@ -181,3 +195,22 @@ def test_the_last_gizmo_callback_applies_the_drags_latest_pose(
     position, _ = scene3d._edits["ball"]
     assert np.allclose(position, (0.2, 0.0, 0.3)), f"the drag ended at an older pose: {position}"
     assert np.allclose(frame.position, (0.2, 0.0, 0.3))
+
+
+def test_a_swap_from_elsewhere_right_after_a_drags_edit_is_drawn(
+    view: tuple[Scene3D, SwappingLoop],
+) -> None:
+    """The drag's edit is the view's own (not drawn again); a swap another client makes
+    just after it is not mistaken for it, and is drawn."""
+    scene3d, loop = view
+    loop.swap(_ball(0.1))
+    loop.acknowledge()
+    scene3d.update(loop.snapshot())
+    assert _drawn(scene3d) == {"ball"}
+    loop.then_elsewhere = Scene.builtin("corridor").to_dict()
+    scene3d._send_edits({"ball": (np.array([0.2, 0.0, 0.2]), np.array([1.0, 0.0, 0.0, 0.0]))})
+    assert scene3d.last_edit_error == ""
+    for _ in range(3):
+        scene3d.update(loop.snapshot())
+    assert _drawn(scene3d) == {"left_wall", "right_wall"}, "the other client's swap was not drawn"
+    assert scene3d.scene_version == loop.version
