@@ -687,10 +687,11 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
     is held still meanwhile (emergency stop: braked, the distances held); after the
     reset the arm's nearest distance, within reach before, has grown with the lift.
 
-    Waits on the events themselves, not on time: the press is repeated until the server
-    sees the drag start (the page may not have drawn the gizmo yet), and the drag's
-    result is read once its end is in and the loop's scene holds the gizmo's last pose
-    (not the first pose that differs, which may be one from the middle of the drag)."""
+    Waits on the events themselves, not on time: the camera counts as set once the page
+    reports it (viser's handle holds a set camera before the page has it), the press is
+    repeated until the server sees the drag start (the page may not have drawn the gizmo
+    yet), and the drag's result is read once its end is in and the loop's scene holds the
+    gizmo's last pose (not the first pose that differs, one from the middle of the drag)."""
     from app.console.scene3d import GIZMO_SCALE_M
 
     api = _api(console.url)
@@ -753,13 +754,36 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
                 phases.append(event.phase)
 
             gizmo.on_update(phase)
+            # The camera as the page reports it (viser's handle takes a set value at once,
+            # before the page has it): in order, awaited on viser's event loop.
+            reports: list[tuple[Any, ...]] = []
+
+            async def reported(cam: Any) -> None:
+                state = (cam.position, cam.look_at, cam.up_direction)
+                reports.append((*(np.array(v) for v in state), float(cam.fov)))
+
+            client.camera.on_update(reported)
             # Look at the ball from the front (-y), level, so its gizmo's z arrow is upright.
             at = np.asarray(ball_at)
+            eye = at + np.array([0.0, -1.0, 0.0])
             client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = tuple(at + np.array([0.0, -1.0, 0.0]))
+            client.camera.position = tuple(eye)
             client.camera.look_at = tuple(at)
             client.camera.fov = 0.6
-            assert wait_for(lambda: np.allclose(client.camera.look_at, at, atol=1e-4), 60.0)
+
+            def viewed() -> bool:
+                """The page's last camera report is the camera sent."""
+                if not reports:
+                    return False
+                pos, look, up, fov = reports[-1]
+                return bool(
+                    np.allclose(pos, eye, atol=1e-4)
+                    and np.allclose(look, at, atol=1e-4)
+                    and np.allclose(up, (0.0, 0.0, 1.0), atol=1e-4)
+                    and abs(fov - 0.6) < 1e-4
+                )
+
+            assert wait_for(viewed, 120.0), f"the page did not take the camera: {reports[-1:]}"
             frame_box = page.evaluate(
                 "(() => { const r = document.getElementById('viser').getBoundingClientRect();"
                 " return [r.x, r.y]; })()"
@@ -768,11 +792,13 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
             before = api.get("/api/state").json()
             # On the z arrow, three quarters of the gizmo's size above its centre.
             x, y = _screen(client.camera, canvas, at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M]))
-            # Pressed until the gizmo is grabbed: the page may not have drawn it from this
-            # camera yet (a press that misses it grabs nothing and moves nothing).
+            # Pressed until the gizmo is grabbed (the page may have the camera a frame
+            # before it has drawn the gizmo from there; a press that misses it grabs
+            # nothing, and without a move turns nothing).
             grabbed = False
             deadline = time.monotonic() + 120.0
             while not grabbed and time.monotonic() < deadline:
+                assert viewed(), f"the camera moved: {reports[-1:]}"
                 seen = phases.count("start")
                 page.mouse.move(x, y)
                 page.mouse.down()
