@@ -23,12 +23,12 @@ What is shown:
 Scene editing: each obstacle is a frame (``/obstacles/<name>``, its mesh and field
 shell as children) with, while moving obstacles is on, a transform gizmo of its own
 (``/gizmos/<name>``). Dragging one moves the obstacle in the page at once and sends
-the edited scene to the loop (:meth:`LoopProcess.set_scene`, at most :data:`EDIT_HZ`
-times a second, the latest pose winning); the loop swaps its collision world between
-two ticks and never stops. A scene set from elsewhere (the
-API, another page) is redrawn when the snapshot's ``scene_version`` moves: every node
-of the old scene (obstacles, shells, gizmos, centre line, area markers and labels) goes
-and the new scene's are drawn.
+the edited scene to the loop (its ``set_scene`` command, at most :data:`EDIT_HZ` times
+a second, the latest pose winning); the loop swaps its collision world between two
+ticks and never stops. A scene set from elsewhere (the API, another page) is redrawn
+when the snapshot's ``scene_version`` moves: every node of the old scene (obstacles,
+shells, gizmos, centre line, area markers and labels) goes and the new scene's are
+drawn.
 """
 
 from __future__ import annotations

@@ -766,10 +766,6 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
             # Look at the ball from the front (-y), level, so its gizmo's z arrow is upright.
             at = np.asarray(ball_at)
             eye = at + np.array([0.0, -1.0, 0.0])
-            client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = tuple(eye)
-            client.camera.look_at = tuple(at)
-            client.camera.fov = 0.6
 
             def viewed() -> bool:
                 """The page's last camera report is the camera sent."""
@@ -783,7 +779,17 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
                     and abs(fov - 0.6) < 1e-4
                 )
 
-            assert wait_for(viewed, 120.0), f"the page did not take the camera: {reports[-1:]}"
+            # Sent again while the page reports another: a page still settling its own
+            # start-up camera can take part of the first one only (its look-at and fov,
+            # its start-up position). viser sends only the parts that differ from the report.
+            deadline = time.monotonic() + 120.0
+            while not viewed() and time.monotonic() < deadline:
+                client.camera.up_direction = (0.0, 0.0, 1.0)
+                client.camera.position = tuple(eye)
+                client.camera.look_at = tuple(at)
+                client.camera.fov = 0.6
+                wait_for(viewed, 15.0)
+            assert viewed(), f"the page did not take the camera: {reports[-1:]}"
             frame_box = page.evaluate(
                 "(() => { const r = document.getElementById('viser').getBoundingClientRect();"
                 " return [r.x, r.y]; })()"
