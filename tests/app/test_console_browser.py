@@ -779,32 +779,37 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
                     and abs(fov - 0.6) < 1e-4
                 )
 
-            # Sent again while the page reports another: a page still settling its own
-            # start-up camera can take part of the first one only (its look-at and fov,
-            # its start-up position). viser sends only the parts that differ from the report.
-            deadline = time.monotonic() + 120.0
-            while not viewed() and time.monotonic() < deadline:
-                client.camera.up_direction = (0.0, 0.0, 1.0)
-                client.camera.position = tuple(eye)
-                client.camera.look_at = tuple(at)
-                client.camera.fov = 0.6
-                wait_for(viewed, 15.0)
-            assert viewed(), f"the page did not take the camera: {reports[-1:]}"
+            def take_camera() -> None:
+                """Sent until the page reports it, and again whenever it reports another:
+                the page puts its start-up camera back when the scene's up direction
+                reaches it (a React effect), which may come after this camera."""
+                deadline = time.monotonic() + 120.0
+                while not viewed() and time.monotonic() < deadline:
+                    # viser sends only the parts that differ from the page's last report.
+                    client.camera.up_direction = (0.0, 0.0, 1.0)
+                    client.camera.position = tuple(eye)
+                    client.camera.look_at = tuple(at)
+                    client.camera.fov = 0.6
+                    wait_for(viewed, 15.0)
+                assert viewed(), f"the page did not take the camera: {reports[-1:]}"
+
+            take_camera()
             frame_box = page.evaluate(
                 "(() => { const r = document.getElementById('viser').getBoundingClientRect();"
                 " return [r.x, r.y]; })()"
             )
             canvas = (frame_box[0] + view[0], frame_box[1] + view[1], view[2], view[3])
             before = api.get("/api/state").json()
-            # On the z arrow, three quarters of the gizmo's size above its centre.
-            x, y = _screen(client.camera, canvas, at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M]))
             # Pressed until the gizmo is grabbed (the page may have the camera a frame
             # before it has drawn the gizmo from there; a press that misses it grabs
             # nothing, and without a move turns nothing).
             grabbed = False
             deadline = time.monotonic() + 120.0
             while not grabbed and time.monotonic() < deadline:
-                assert viewed(), f"the camera moved: {reports[-1:]}"
+                take_camera()
+                # On the z arrow, three quarters of the gizmo's size above its centre.
+                tip = at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M])
+                x, y = _screen(client.camera, canvas, tip)
                 seen = phases.count("start")
                 page.mouse.move(x, y)
                 page.mouse.down()
