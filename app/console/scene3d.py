@@ -20,12 +20,15 @@ What is shown:
 * force arrows per component (eq. 5) and the total force (eq. 6) at the tip;
 * the task's centre line and area markers when the scene has them.
 
-Scene editing: each obstacle hangs under a transform gizmo (``/obstacles/<name>``,
-its mesh and field shell as children). Dragging one moves the obstacle in the page at
-once and sends the edited scene to the loop (:meth:`LoopProcess.set_scene`, at most
-:data:`EDIT_HZ` times a second, the latest pose winning); the loop swaps its
-collision world between two ticks and never stops. A scene set from elsewhere (the
-API, another page) is redrawn when the snapshot's ``scene_version`` moves.
+Scene editing: each obstacle is a frame (``/obstacles/<name>``, its mesh and field
+shell as children) with, while moving obstacles is on, a transform gizmo of its own
+(``/gizmos/<name>``). Dragging one moves the obstacle in the page at once and sends
+the edited scene to the loop (its ``set_scene`` command, at most :data:`EDIT_HZ` times
+a second, the latest pose winning); the loop swaps its collision world between two
+ticks and never stops. A scene set from elsewhere (the API, another page) is redrawn
+when the snapshot's ``scene_version`` moves: every node of the old scene (obstacles,
+shells, gizmos, centre line, area markers and labels) goes and the new scene's are
+drawn.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import viser
 
 from app.assemble import load_scene_spec
 from app.console.loop import LoopProcess, LoopUnavailableError
+from app.console.loop.engine import validate_scene
 from app.console.settings import Settings
 from app.console.viser_gate import ViserGate
 from core.fields import threshold
@@ -158,12 +162,14 @@ class Scene3D:
         self._last_t = -1.0
         self._delta_f = math.nan
         self._shells: list[Any] = []
-        self._obstacle_nodes: list[Any] = []
         self.frames = 0
         self.gate: ViserGate | None = None
         """Admits only the console's relay to viser's port (set by :meth:`start`)."""
         self._sent: dict[Any, Any] = {}
         self.scene_version = -1
+        # The scene (its file form) the obstacles and task are drawn from: a swap to the
+        # same content is not drawn again (that would remove a gizmo mid-drag).
+        self._drawn: dict[str, Any] = scene.to_dict()
         self._own_versions: set[int] = set()
         self._edits: dict[str, tuple[FloatArray, FloatArray]] = {}
         self._edit_lock = threading.Lock()
@@ -251,24 +257,7 @@ class Scene3D:
         self.ghost.update_cfg(q0)
         self.arm_poser = ArmPoser(self.urdf)
         self.ghost_poser = ArmPoser(self.ghost)
-        self._build_obstacles()
-        task = self.scene.task or {}
-        line = task.get("centerline")
-        if line is not None and len(line) >= 2:
-            pts = np.asarray(line, dtype=np.float64)
-            segs = np.stack([pts[:-1], pts[1:]], axis=1)
-            s.add_line_segments(
-                "/task/centerline",
-                segs,
-                colors=(40, 120, 255),
-                thickness=3.0,
-                thickness_units="screen",
-            )
-        for name, p in (task.get("areas") or {}).items():
-            pos = np.asarray(p, dtype=np.float64)
-            s.add_icosphere(f"/task/areas/{name}", radius=0.008, color=(40, 120, 255), position=pos)
-            # The label is the marker's child: its position is relative to the marker.
-            s.add_label(f"/task/areas/{name}/label", str(name), position=LABEL_OFFSET_M)
+        self._build_scene()
         # The components' field ellipsoids: one batched mesh (a unit sphere per component,
         # scaled per axis), so a frame sends at most its positions, radii and colours.
         import trimesh
@@ -312,15 +301,43 @@ class Scene3D:
             head_length=head_length_m,
         )
 
+    def _build_scene(self) -> None:
+        """Draw :attr:`scene` (obstacles, field shells at the next frame, task), in place
+        of whatever scene was drawn before: all of the old one's nodes go."""
+        self._build_obstacles()
+        self._build_task()
+
+    def _build_task(self) -> None:
+        """The task's centre line and area markers (each label its marker's child)."""
+        s = self.server.scene
+        s.remove_by_name("/task")  # the old scene's, children and all
+        task = self.scene.task or {}
+        line = task.get("centerline")
+        if line is not None and len(line) >= 2:
+            pts = np.asarray(line, dtype=np.float64)
+            segs = np.stack([pts[:-1], pts[1:]], axis=1)
+            s.add_line_segments(
+                "/task/centerline",
+                segs,
+                colors=(40, 120, 255),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        for name, p in (task.get("areas") or {}).items():
+            pos = np.asarray(p, dtype=np.float64)
+            s.add_icosphere(f"/task/areas/{name}", radius=0.008, color=(40, 120, 255), position=pos)
+            # The label is the marker's child: its position is relative to the marker.
+            s.add_label(f"/task/areas/{name}/label", str(name), position=LABEL_OFFSET_M)
+
     def _build_obstacles(self) -> None:
-        """Each obstacle: a gizmo at its pose, its mesh (local frame) as the gizmo's child."""
+        """Each obstacle: a frame at its pose, its mesh (local frame) as the frame's child
+        (and its gizmo, a separate node, while obstacles can be moved)."""
         import dataclasses
 
         s = self.server.scene
-        for node in self._obstacle_nodes:
-            with contextlib.suppress(Exception):
-                node.remove()
-        self._obstacle_nodes = []
+        # The old scene's frames, meshes and field shells, including any of an obstacle
+        # the new scene does not have.
+        s.remove_by_name("/obstacles")
         self._remove_gizmos()
         self._frames: dict[str, tuple[Any, dict[str, Any]]] = {}
         self._shells = []
@@ -342,7 +359,6 @@ class Scene3D:
                 np.asarray(mesh.faces, dtype=np.uint32),
                 color=_OBSTACLE_RGB,
             )
-            self._obstacle_nodes.append(frame)
             self._local_meshes.append(mesh)
         if self.editing:
             self._add_gizmos()
@@ -407,12 +423,24 @@ class Scene3D:
         self._gizmos: dict[str, Any] = {}
 
     def _on_gizmo(self, name: str, frame: Any) -> Any:
+        """The callback of a gizmo's drag (its start, every pose, its end).
+
+        viser runs a plain callback in a thread pool, so the callbacks of one drag may
+        run out of order and side by side; viser sets the handle's pose before it hands
+        on each. Each callback takes the handle's pose as it is when it holds the lock
+        and moves the frame and queues the pose under that lock: whichever runs last
+        applies the drag's latest pose, not the one of the update that called it.
+        """
+
         def moved(event: Any) -> None:
             h = event.target
-            pose = (np.asarray(h.position, dtype=np.float64), np.asarray(h.wxyz, dtype=np.float64))
-            frame.position = tuple(float(v) for v in pose[0])
-            frame.wxyz = tuple(float(v) for v in pose[1])
             with self._edit_lock:
+                pose = (
+                    np.array(h.position, dtype=np.float64),
+                    np.array(h.wxyz, dtype=np.float64),
+                )
+                frame.position = tuple(float(v) for v in pose[0])
+                frame.wxyz = tuple(float(v) for v in pose[1])
                 self._edits[name] = pose
             self._edit_wake.set()
 
@@ -440,48 +468,76 @@ class Scene3D:
             if not edits:
                 continue
             started = time.monotonic()
-            try:
-                data = copy.deepcopy(self.loop.scene())
-                for obs in data.get("obstacles", []):
-                    if obs.get("name") in edits:
-                        p, q = edits[obs["name"]]
-                        q = q / (np.linalg.norm(q) or 1.0)
-                        obs["position"] = [float(v) for v in p]
-                        obs.pop("rpy_deg", None)
-                        obs["quat_wxyz"] = [float(v) for v in q]
-                self._in_flight = True
-                self.loop.set_scene(data)
-                with contextlib.suppress(LoopUnavailableError, KeyError):
-                    version = int(self.loop.snapshot()["scene_version"])
-                    self._own_versions.add(version)
-                    self.scene_version = version
-                from core.geometry import Scene as _Scene
-
-                self.scene = _Scene.from_dict(self.loop.scene())
-                self.edits_sent += 1
-                self.last_edit_error = ""
-            except Exception as exc:  # a refused pose leaves the loop's scene as it was
-                self.last_edit_error = str(exc)
-            finally:
-                self._in_flight = False
+            self._send_edits(edits)
             rest = period - (time.monotonic() - started)
             if rest > 0 and self._stop.wait(rest):
                 return
 
+    def _send_edits(self, edits: dict[str, tuple[FloatArray, FloatArray]]) -> None:
+        """The loop's scene with these obstacles' poses (name: position, wxyz), swapped in.
+
+        The swap's own version is the one the loop acknowledges (a snapshot read after
+        it may already show a swap from elsewhere, which must still be drawn).
+        """
+        from core.geometry import Scene as _Scene
+
+        try:
+            data = copy.deepcopy(self.loop.scene())
+            for obs in data.get("obstacles", []):
+                if obs.get("name") in edits:
+                    p, q = edits[obs["name"]]
+                    q = q / (np.linalg.norm(q) or 1.0)
+                    obs["position"] = [float(v) for v in p]
+                    obs.pop("rpy_deg", None)
+                    obs["quat_wxyz"] = [float(v) for v in q]
+            self._in_flight = True
+            validate_scene(data)  # named-field errors here, as LoopProcess.set_scene does
+            done = self.loop.command("set_scene", data)
+            version = int(done["scene_version"])
+            self._own_versions.add(version)
+            # What was sent, not the loop's scene now: a swap from elsewhere may be in
+            # already, and it is drawn when its version is seen.
+            self.scene = _Scene.from_dict(data)
+            self._drawn = data  # the frames show it already (the gizmo moved them)
+            self.scene_version = max(self.scene_version, version)
+            self.edits_sent += 1
+            self.last_edit_error = ""
+        except Exception as exc:  # a refused pose leaves the loop's scene as it was
+            self.last_edit_error = str(exc)
+        finally:
+            self._in_flight = False
+
     def _follow_scene(self, version: int) -> None:
-        """A scene set elsewhere (API, another page): redraw its obstacles."""
+        """A scene set elsewhere (API, another page): redraw it.
+
+        The loop's snapshot that shows a swap's ``scene_version`` arrives a moment
+        before the swapped-in scene (which comes with the swap's acknowledgement), so
+        the scene is read after a round trip to the loop (a ping, acknowledged after
+        the swap was): it is that version's or a newer one, never the one it replaced.
+        The version counts as drawn only once its scene was read; a failed read is
+        tried again at the next frame. A scene the same as the one drawn is not drawn
+        again: the read for one version may already give the next one's scene.
+        """
         from core.geometry import Scene as _Scene
 
         if self._in_flight:
             return  # our own edit's answer is on its way; decide when it is in
-        self.scene_version = version
         if version in self._own_versions:
+            self.scene_version = version
             return
-        with contextlib.suppress(LoopUnavailableError, KeyError, ValueError):
-            scene = _Scene.from_dict(self.loop.scene())
-            with self._build_lock, self.server.atomic():
-                self.scene = scene
-                self._build_obstacles()
+        try:
+            self.loop.command("ping")
+            data = self.loop.scene()
+            scene = _Scene.from_dict(data)
+        except (LoopUnavailableError, KeyError, ValueError):
+            return
+        self.scene_version = version
+        if data == self._drawn:
+            return  # drawn already (the read after an earlier version's ping was this one)
+        with self._build_lock, self.server.atomic():
+            self.scene = scene
+            self._drawn = data
+            self._build_scene()
 
     # ------------------------------------------------------------ live parts
 

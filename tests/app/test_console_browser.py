@@ -289,6 +289,74 @@ def test_area_labels_sit_at_their_markers(console: ServerThread) -> None:
         assert np.allclose(label.position, LABEL_OFFSET_M)
 
 
+def _scene_nodes(scene3d: Any) -> set[str]:
+    """The scene-dependent nodes of the 3D view (viser's registry of live nodes)."""
+    names = set(scene3d.server.scene._handle_from_node_name)
+    return {n for n in names if n.startswith(("/obstacles/", "/task/", "/gizmos/"))}
+
+
+def _expected_nodes(scene: dict[str, Any], gizmos: bool) -> set[str]:
+    """The nodes a view of ``scene`` draws: per obstacle its frame, mesh and field shell
+    (and gizmo while obstacles can be moved); the task's centre line and area markers."""
+    names: set[str] = set()
+    for o in scene.get("obstacles", []):
+        names |= {f"/obstacles/{o['name']}", f"/obstacles/{o['name']}/mesh"}
+        names.add(f"/obstacles/{o['name']}/field")
+        if gizmos:
+            names.add(f"/gizmos/{o['name']}")
+    task = scene.get("task") or {}
+    if task.get("centerline") is not None and len(task["centerline"]) >= 2:
+        names.add("/task/centerline")
+    if task.get("areas"):
+        names.add("/task/areas")
+        for a in task["areas"]:
+            names |= {f"/task/areas/{a}", f"/task/areas/{a}/label"}
+    return names
+
+
+def test_a_scene_swap_redraws_every_part_of_the_view(console: ServerThread) -> None:
+    """After a scene is swapped in (the API here), the view holds the new scene's
+    obstacles, field shells, gizmos and task markers and nothing of the old one; swapped
+    back, it holds the first scene's parts again, each once, the labels at their markers."""
+    from app.console.scene3d import LABEL_OFFSET_M
+
+    api = _api(console.url)
+    app = console.server.config.app if console.server is not None else None
+    scene3d = app.state.scene3d
+    handles = scene3d.server.scene._handle_from_node_name
+
+    def differs(scene: dict[str, Any], gizmos: bool = False) -> set[str]:
+        """The nodes drawn but not wanted and wanted but not drawn, once the view followed."""
+        want = _expected_nodes(scene, gizmos)
+        wait_for(lambda: _scene_nodes(scene3d) == want)
+        return _scene_nodes(scene3d) ^ want
+
+    corridor = api.get("/api/scene").json()
+    assert corridor["name"] == "corridor" and corridor["task"]["areas"]
+    assert not (diff := differs(corridor)), f"the corridor's view: {sorted(diff)}"
+    first = {n: h for n, h in handles.items() if n in _scene_nodes(scene3d)}
+    scene3d.set_editing(True)
+    try:
+        for name in ("demo", "empty"):
+            assert api.put(f"/api/scene/builtin/{name}").status_code == 200
+            scene = api.get("/api/scene").json()
+            assert not (diff := differs(scene, gizmos=True)), f"the {name} view: {sorted(diff)}"
+            assert len(scene3d._shells) == len(scene["obstacles"])
+            assert not any(h._impl.removed for h in scene3d._shells)
+    finally:
+        scene3d.set_editing(False)
+        assert api.put("/api/scene/builtin/corridor").status_code == 200
+    assert not (diff := differs(corridor)), f"the corridor's view again: {sorted(diff)}"
+    again = {n: h for n, h in handles.items() if n in _scene_nodes(scene3d)}
+    assert set(again) == set(first)
+    # Drawn anew (the first scene's handles went with it), not left over.
+    assert all(again[n] is not first[n] for n in first)
+    assert len(scene3d._shells) == len(corridor["obstacles"])
+    for name, p in corridor["task"]["areas"].items():
+        assert np.allclose(handles[f"/task/areas/{name}"].position, p)
+        assert np.allclose(handles[f"/task/areas/{name}/label"].position, LABEL_OFFSET_M)
+
+
 def _open(p: Any, base_url: str, viser: bool = False) -> tuple[Any, Any, list[str]]:
     """A page on the console, its status running and its rule table drawn."""
     browser = launch(p)
@@ -693,7 +761,13 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
     """A real drag in Chromium: the pointer presses on the obstacle's gizmo in the 3D view
     and lifts it; viser's client sends the new pose and the loop's scene follows. The arm
     is held still meanwhile (emergency stop: braked, the distances held); after the
-    reset the arm's nearest distance, within reach before, has grown with the lift."""
+    reset the arm's nearest distance, within reach before, has grown with the lift.
+
+    Waits on the events themselves, not on time: the camera counts as set once the page
+    reports it (viser's handle holds a set camera before the page has it), the press is
+    repeated until the server sees the drag start (the page may not have drawn the gizmo
+    yet), and the drag's result is read once its end is in and the loop's scene holds the
+    gizmo's last pose (not the first pose that differs, one from the middle of the drag)."""
     from app.console.scene3d import GIZMO_SCALE_M
 
     api = _api(console.url)
@@ -725,6 +799,8 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
         with playwright_sync.sync_playwright() as p:
             browser = launch(p)
             page = browser.new_page(viewport={"width": 1280, "height": 900})
+            # This page's viser client, not one a page of an earlier test left behind.
+            earlier = set(scene3d.server.get_clients())
             page.goto(console.url + "/", wait_until="domcontentloaded", timeout=180_000)
             view = None
             deadline = time.monotonic() + 240.0
@@ -740,43 +816,98 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
                     view = boxes[0] if boxes else None
                 time.sleep(0.5)
             assert view is not None, "the 3D view did not draw"
-            assert wait_for(lambda: scene3d.server.get_clients(), 120.0)
-            client = next(iter(scene3d.server.get_clients().values()))
+            ours = wait_for(lambda: set(scene3d.server.get_clients()) - earlier, 120.0)
+            assert ours, "the page's viser client did not connect"
+            client = scene3d.server.get_clients()[min(ours)]
             assert wait_for(lambda: client.camera._state.update_timestamp != 0.0, 60.0)
             scene3d.set_editing(True)
+            gizmo = scene3d._gizmos["ball"]
+            # The drag as the server sees it: start (the press grabbed the gizmo), poses,
+            # end (every pose of the drag is in). In order: awaited on viser's event loop.
+            phases: list[str] = []
+
+            async def phase(event: Any) -> None:
+                phases.append(event.phase)
+
+            gizmo.on_update(phase)
+            # The camera as the page reports it (viser's handle takes a set value at once,
+            # before the page has it): in order, awaited on viser's event loop.
+            reports: list[tuple[Any, ...]] = []
+
+            async def reported(cam: Any) -> None:
+                state = (cam.position, cam.look_at, cam.up_direction)
+                reports.append((*(np.array(v) for v in state), float(cam.fov)))
+
+            client.camera.on_update(reported)
             # Look at the ball from the front (-y), level, so its gizmo's z arrow is upright.
             at = np.asarray(ball_at)
-            client.camera.up_direction = (0.0, 0.0, 1.0)
-            client.camera.position = tuple(at + np.array([0.0, -1.0, 0.0]))
-            client.camera.look_at = tuple(at)
-            client.camera.fov = 0.6
-            assert wait_for(lambda: np.allclose(client.camera.look_at, at, atol=1e-4), 60.0)
-            time.sleep(2.0)  # drawn from there
+            eye = at + np.array([0.0, -1.0, 0.0])
+
+            def viewed() -> bool:
+                """The page's last camera report is the camera sent."""
+                if not reports:
+                    return False
+                pos, look, up, fov = reports[-1]
+                return bool(
+                    np.allclose(pos, eye, atol=1e-4)
+                    and np.allclose(look, at, atol=1e-4)
+                    and np.allclose(up, (0.0, 0.0, 1.0), atol=1e-4)
+                    and abs(fov - 0.6) < 1e-4
+                )
+
+            def take_camera() -> None:
+                """Sent until the page reports it, and again whenever it reports another:
+                the page puts its start-up camera back when the scene's up direction
+                reaches it (a React effect), which may come after this camera."""
+                deadline = time.monotonic() + 120.0
+                while not viewed() and time.monotonic() < deadline:
+                    # viser sends only the parts that differ from the page's last report.
+                    client.camera.up_direction = (0.0, 0.0, 1.0)
+                    client.camera.position = tuple(eye)
+                    client.camera.look_at = tuple(at)
+                    client.camera.fov = 0.6
+                    wait_for(viewed, 15.0)
+                assert viewed(), f"the page did not take the camera: {reports[-1:]}"
+
+            take_camera()
             frame_box = page.evaluate(
                 "(() => { const r = document.getElementById('viser').getBoundingClientRect();"
                 " return [r.x, r.y]; })()"
             )
             canvas = (frame_box[0] + view[0], frame_box[1] + view[1], view[2], view[3])
             before = api.get("/api/state").json()
-            # On the z arrow, three quarters of the gizmo's size above its centre.
-            x, y = _screen(client.camera, canvas, at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M]))
-            page.mouse.move(x, y)
-            page.mouse.down()
+            # Pressed until the gizmo is grabbed (the page may have the camera a frame
+            # before it has drawn the gizmo from there; a press that misses it grabs
+            # nothing, and without a move turns nothing).
+            grabbed = False
+            deadline = time.monotonic() + 120.0
+            while not grabbed and time.monotonic() < deadline:
+                take_camera()
+                # On the z arrow, three quarters of the gizmo's size above its centre.
+                tip = at + np.array([0.0, 0.0, 0.75 * GIZMO_SCALE_M])
+                x, y = _screen(client.camera, canvas, tip)
+                seen = phases.count("start")
+                page.mouse.move(x, y)
+                page.mouse.down()
+                grabbed = bool(wait_for(lambda: phases.count("start") > seen, 10.0))  # noqa: B023
+                if not grabbed:
+                    page.mouse.up()
+            assert grabbed, f"the press never grabbed the gizmo: {phases}"
             page.mouse.move(x, y - 5)
             page.mouse.move(x, y - 300, steps=3)  # about 0.2 m up at this distance
             page.mouse.up()
+            # Settled: the drag's end is in, and the loop's scene holds its last pose.
             moved = wait_for(
                 lambda: (
-                    (q := api.get("/api/scene").json()["obstacles"][0]["position"])
-                    and np.linalg.norm(np.asarray(q) - at) > 0.01
+                    phases[-1:] == ["end"]
+                    and (q := api.get("/api/scene").json()["obstacles"][0]["position"])
+                    and np.allclose(q, gizmo.position, rtol=0.0, atol=1e-6)
                     and q
                 ),
                 60.0,
             )
             browser.close()
-        assert moved, (
-            f"the loop's scene did not follow the drag: {scene3d._gizmos['ball'].position}"
-        )
+        assert moved, f"the loop's scene did not follow the drag: {gizmo.position}, {phases}"
         assert np.allclose(scene3d._frames["ball"][0].position, moved, atol=1e-6)
         assert min(d for c in before["components"] for d in c["distance"]) < d_max - 1e-3
         assert np.asarray(moved)[2] > at[2] + 0.12, f"lifted by the drag: {moved}"
