@@ -110,7 +110,9 @@ class SessionListener:
         elif kind == "snapshot":
             self._snapshot(msg[1])
         elif kind == "ack":
-            _, _cid, ok, payload = msg
+            ok, payload = msg[2], msg[3]
+            if len(msg) > 4 and isinstance(msg[4], Mapping):
+                self._snapshot(msg[4])  # the snapshot right after the edit
             if ok and isinstance(payload, Mapping) and isinstance(payload.get("scene"), Mapping):
                 # The API's PUT /api/scene or a gizmo's move: the new scene in full.
                 version = int(payload.get("scene_version", 0))

@@ -61,6 +61,41 @@ def test_rules_edit_is_acknowledged_and_seen_at_once(loop: LoopProcess) -> None:
     loop.set_rules(RuleBase.default().to_dict())
 
 
+def test_an_edits_version_never_shows_before_its_scene(loop: LoopProcess) -> None:
+    """A reader that sees a scene swap's version in the snapshot then reads the scene
+    gets the swapped-in scene, never the one it replaced (the snapshot and the scene
+    arrive in one message, the acknowledgement)."""
+    import threading
+
+    from core.geometry import Scene
+
+    start = loop.snapshot()["scene_version"]
+    names: dict[int, str] = {start: loop.scene()["name"]}
+    wrong: list[tuple[int, str, str]] = []
+    stop = threading.Event()
+
+    def read() -> None:
+        while not stop.is_set():
+            version = loop.snapshot()["scene_version"]
+            name = loop.scene()["name"]
+            want = names.get(version)
+            if want is not None and name != want and version == max(names):
+                wrong.append((version, name, want))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        for i in range(12):
+            scene = Scene.builtin("demo" if i % 2 == 0 else "corridor").to_dict()
+            names[start + i + 1] = scene["name"]
+            loop.set_scene(scene)
+    finally:
+        stop.set()
+        reader.join(5.0)
+    assert loop.snapshot()["scene_version"] == start + 12
+    assert not wrong, wrong[:3]
+
+
 def test_child_refuses_bad_rules_even_without_the_parent_check(loop: LoopProcess) -> None:
     before = (loop.rules(), loop.snapshot()["rules_version"])
     bad = copy.deepcopy(RuleBase.default().to_dict())

@@ -15,8 +15,11 @@ Two pipes connect them:
 * events, child → parent: ``("progress", report)`` while it starts (importing,
   assembling, compiling which kernel: :mod:`app.console.loop.startup`),
   ``("ready", snapshot)``, ``("snapshot", snapshot)`` at ``snapshot_hz``,
-  ``("ack", id, ok, payload_or_reason)``, ``("fatal", reason)``. A reader thread
-  in the parent keeps only the latest snapshot.
+  ``("ack", id, ok, payload_or_reason, snapshot)``, ``("fatal", reason)``. A reader
+  thread in the parent keeps only the latest snapshot. A successful edit's
+  acknowledgement carries the new rule base or scene and the snapshot taken right
+  after it (None when refused), so the parent takes both in one step: a reader never
+  sees the edit's version in a snapshot while the rules or scene are still the old.
 
 While it starts (:attr:`LoopProcess.starting`) nothing reaches the devices (they
 are opened once everything is compiled); an emergency stop asked for meanwhile is
@@ -207,13 +210,13 @@ def _apply_command(engine: Engine, events: Any, cid: int, kind: str, payload: An
             result["rules"] = engine.systems.to_dict()
         if kind == "set_scene":
             result["scene"] = engine.controller.scene.to_dict()
-        # A fresh snapshot first, so a read right after the ack sees the edit.
-        events.send(("snapshot", engine.snapshot()))
-        events.send(("ack", cid, True, result))
+        # The fresh snapshot travels with the ack, so a read right after it sees the
+        # edit, and the edit's version never shows before its rules or scene.
+        events.send(("ack", cid, True, result, engine.snapshot()))
     except CommandError as exc:
-        events.send(("ack", cid, False, {"field": exc.field, "reason": exc.reason}))
+        events.send(("ack", cid, False, {"field": exc.field, "reason": exc.reason}, None))
     except Exception as exc:
-        events.send(("ack", cid, False, {"field": "", "reason": repr(exc)}))
+        events.send(("ack", cid, False, {"field": "", "reason": repr(exc)}, None))
 
 
 def _run(
@@ -671,8 +674,14 @@ class LoopProcess:
                     self._reported = True
                 elif kind == "ack" and msg[1] in self._orphans:
                     self._orphans.discard(msg[1])
+                    if len(msg) > 4 and msg[4] is not None:
+                        self._snapshot = msg[4]
+                        self._snapshots_seen += 1
                 elif kind == "ack":
-                    _, cid, ok, payload = msg
+                    cid, ok, payload = msg[1], msg[2], msg[3]
+                    if len(msg) > 4 and msg[4] is not None:
+                        self._snapshot = msg[4]
+                        self._snapshots_seen += 1
                     if ok and isinstance(payload, dict) and "rules" in payload:
                         self._rules = payload.pop("rules")
                     if ok and isinstance(payload, dict) and "scene" in payload:
