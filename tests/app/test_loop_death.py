@@ -200,6 +200,39 @@ def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
         os.close(proc.sentinel)
 
 
+def test_a_process_that_exited_before_its_pipes_closed_is_faulted_not_gone() -> None:
+    """The other order: the kernel reports the exit while the reader has not yet seen
+    the pipes close. The console answers faulted from that moment (not 503 'not
+    running'), and the reason names the signal once the pipes close."""
+    import multiprocessing
+
+    lp = LoopProcess({"falcon": "sim", "arm": "sim"})
+    proc = _DyingProcess()
+    evt_parent, evt_child = multiprocessing.Pipe(duplex=False)
+    lp._evt_parent, lp._proc, lp._ready = evt_parent, proc, True
+    lp._snapshot = {"t_s": 1.0, "status": "running", "fault_log": [], "notes": []}
+    reader = threading.Thread(target=lp._read_events, daemon=True)
+    reader.start()
+    got: dict[str, Any] = {}
+    try:
+        proc.exit(-signal.SIGKILL)  # exited; the pipes are still open
+        assert lp.available and not lp.alive  # held as a fault, handed out
+        asking = threading.Thread(target=lambda: got.update(snapshot=lp.snapshot()))
+        asking.start()
+        time.sleep(0.05)
+        evt_child.close()
+        proc.close_pipes()
+        asking.join(10.0)
+        assert got["snapshot"]["status"] == "faulted"
+        assert "killed by SIGKILL" in got["snapshot"]["fault"], got
+        assert lp.wait_secured(10.0)
+    finally:
+        proc.exit(-signal.SIGKILL)
+        reader.join(10.0)
+        evt_parent.close()
+        os.close(proc.sentinel)
+
+
 PARENT = textwrap.dedent(
     """
     import json, sys, time

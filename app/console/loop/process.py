@@ -641,6 +641,8 @@ class LoopProcess:
     @property
     def available(self) -> bool:
         """Running, or died and held as a fault (a reset starts a fresh process)."""
+        with self._lock:
+            self._notice_exit_locked()
         return self.alive or bool(self._death)
 
     def _read_events(self) -> None:
@@ -703,12 +705,27 @@ class LoopProcess:
             self._ready = False
             self._eof = True
             if died:  # faulted at once (never 'not running' in between); why follows
-                self._death = "control loop process died"
-                self._death_pending = True
-                self._death_t = time.monotonic()
+                self._mark_dead_locked()
             self._cond.notify_all()
         if died:
             self._on_death(proc)
+
+    def _mark_dead_locked(self) -> None:
+        """Fault at once on a death (lock held); :meth:`_on_death` then says how it ended."""
+        if not self._death:
+            self._death = "control loop process died"
+            self._death_pending = True
+        if self._death_t is None:
+            self._death_t = time.monotonic()
+
+    def _notice_exit_locked(self) -> None:
+        """A loop process that has exited while its pipes are not yet seen closed (lock
+        held): faulted from now on, not 'not running' (the reader thread secures the
+        devices and names the signal once it sees the pipes close)."""
+        proc = self._proc
+        ready = self._ready and not self._stopping and not self._death
+        if ready and proc is not None and not proc.is_alive():
+            self._mark_dead_locked()
 
     def _on_death(self, proc: Any) -> None:
         """The loop process died unasked (already faulted): say how, make the devices safe."""
@@ -763,6 +780,7 @@ class LoopProcess:
     def snapshot(self) -> dict[str, Any]:
         """The latest state (JSON-ready; see :func:`_snapshot`). Raises if not running."""
         with self._lock:
+            self._notice_exit_locked()
             if self._death:
                 return self._faulted_snapshot()
             ready = self._ready
