@@ -161,7 +161,7 @@ function sliderRow(label, min, max, step, value, onCommit, attrs = {}) {
   out.textContent = (+value).toPrecision(3);
   input.addEventListener("input", () => { out.textContent = (+input.value).toPrecision(3); });
   // Apply on release (and keyboard): one validated edit per gesture.
-  input.addEventListener("change", () => onCommit(parseFloat(input.value)));
+  input.addEventListener("change", () => { if (!redrawing) onCommit(parseFloat(input.value)); });
   row.append(lab, input, out);
   return { row, input, out };
 }
@@ -342,6 +342,7 @@ function renderTable() {
   table.innerHTML = html;
   table.querySelectorAll("select").forEach((sel) => {
     sel.addEventListener("change", () => {
+      if (redrawing) return;
       putRules(editedDoc((s) => { s.rules[sel.dataset.d][sel.dataset.v] = sel.value; }));
     });
   });
@@ -390,7 +391,7 @@ function numberRow(label, value, attrs, onCommit, note = "") {
   input.type = "number";
   Object.entries(attrs).forEach(([k, v]) => input.setAttribute(k, v));
   input.value = value;
-  input.addEventListener("change", () => onCommit(input.valueAsNumber, input));
+  input.addEventListener("change", () => { if (!redrawing) onCommit(input.valueAsNumber, input); });
   const hint = document.createElement("span");
   hint.className = "note";
   hint.textContent = note;
@@ -672,14 +673,24 @@ function drawAggregated(u, a, rb, sN) {
   canvas.dataset.centroid = String(a.spread_m);
 }
 
+// Set while the page replaces its inputs: the browser commits a focused input that was
+// typed in as it is removed (a change event), which is no edit of the operator's (after a
+// refusal it would send the refused value again, and redraw once more).
+let redrawing = 0;
+
 function renderRules() {
-  renderSystemSelect();
-  renderTable();
-  renderMFs();
-  renderDiff();
-  showHistory();
-  drawSurface();
-  renderViewer(true);
+  redrawing += 1;
+  try {
+    renderSystemSelect();
+    renderTable();
+    renderMFs();
+    renderDiff();
+    showHistory();
+    drawSurface();
+    renderViewer(true);
+  } finally {
+    redrawing -= 1;
+  }
 }
 
 /** Re-read the server's rule base. Redrawn only when it differs from the one shown

@@ -456,6 +456,8 @@ def test_undo_redo_diff_and_the_cost_limit(base_url: str) -> None:
             "#eval-cost"
         )
         before = api.get("/api/rules").json()
+        puts: list[str] = []
+        page.on("request", lambda r: r.method == "PUT" and puts.append(r.url))
         box = page.locator('input[data-var="spread"][data-key="points"]')
         box.fill(str(limit + 1))
         box.dispatch_event("change")
@@ -467,13 +469,17 @@ def test_undo_redo_diff_and_the_cost_limit(base_url: str) -> None:
         assert "Refused" in page.inner_text("#message")
         assert api.get("/api/rules").json() == before
         # After a refusal the page reloads the server's rule base and redraws its
-        # inputs; edit only once the redrawn box shows the old value again.
+        # inputs; edit only once the redrawn box shows the old value again and the
+        # page has nothing in flight.
         page.wait_for_function(
             "(v) => document.querySelector("
-            '\'input[data-var="spread"][data-key="points"]\').value === v',
+            '\'input[data-var="spread"][data-key="points"]\').value === v'
+            " && state.pending === 0",
             arg=str(before["spread"]["points"]),
             timeout=30_000,
         )
+        # The redraw sent nothing (the browser commits the focused box as it is removed).
+        assert len(puts) == 1, puts
         box = page.locator('input[data-var="spread"][data-key="points"]')
         box.fill(str(limit))
         box.dispatch_event("change")
