@@ -49,6 +49,10 @@ class _Recorded:
     def scene(self) -> dict[str, Any]:
         return self._scene
 
+    def command(self, kind: str, payload: Any = None) -> dict[str, Any]:
+        """The view's round trip to the loop (a ``ping`` before it reads a new scene)."""
+        return {"status": str(self.snaps[0].get("status", "running"))}
+
 
 def full_frame(view: Any, snap: dict[str, Any]) -> None:
     """Every live part sent, each on its own, the arms by full forward kinematics."""
