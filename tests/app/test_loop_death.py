@@ -52,6 +52,11 @@ def rig() -> Iterator[tuple[FalconTwin, TwinHost, SimBrickServer, dict[str, Any]
             falcon=host.spec,
             falcon_twin_key=host.authkey.hex(),
             arm=f"socket:127.0.0.1:{brick.port}",
+            # Each exchange is a round trip to the twin in this process: a fresh loop's
+            # first ticks over it take 1-2 ms, which would trip the overrun watchdog
+            # (10 in a row) before the reset under test is seen running. These tests
+            # are about the loop's death, not its overruns (test_chaos has those).
+            overrun_ticks=200,
         )
         yield twin, host, brick, options
 
