@@ -11,6 +11,7 @@ over the simulated brick on TCP, whose motors keep their last power likewise.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -163,10 +164,10 @@ class _DyingProcess:
         return self.exitcode is None
 
 
-def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
-    """Between the dead process's pipes closing and its exit status there is a moment
-    (under load, milliseconds): the console is faulted at once, and what it says then
-    already names the signal instead of a bare 'died'."""
+@contextlib.contextmanager
+def _dying_loop() -> Iterator[tuple[LoopProcess, _DyingProcess, Any]]:
+    """A LoopProcess whose process is a :class:`_DyingProcess`, its event reader running;
+    yields (the loop, the stand-in, the child's end of the event pipe)."""
     import multiprocessing
 
     lp = LoopProcess({"falcon": "sim", "arm": "sim"})
@@ -175,13 +176,26 @@ def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
     lp._evt_parent, lp._proc, lp._ready = evt_parent, proc, True
     reader = threading.Thread(target=lp._read_events, daemon=True)
     reader.start()
-    got: dict[str, Any] = {}
-    readers = [
-        threading.Thread(target=lambda: got.update(snapshot=lp.snapshot())),
-        threading.Thread(target=lambda: got.update(died=lp.died)),
-        threading.Thread(target=lambda: got.update(estop=lp.estop())),
-    ]
     try:
+        yield lp, proc, evt_child
+    finally:
+        proc.exit(-signal.SIGKILL)
+        reader.join(10.0)
+        evt_parent.close()
+        os.close(proc.sentinel)
+
+
+def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
+    """Between the dead process's pipes closing and its exit status there is a moment
+    (under load, milliseconds): the console is faulted at once, and what it says then
+    already names the signal instead of a bare 'died'."""
+    got: dict[str, Any] = {}
+    with _dying_loop() as (lp, proc, evt_child):
+        readers = [
+            threading.Thread(target=lambda: got.update(snapshot=lp.snapshot())),
+            threading.Thread(target=lambda: got.update(died=lp.died)),
+            threading.Thread(target=lambda: got.update(estop=lp.estop())),
+        ]
         evt_child.close()
         proc.close_pipes()
         assert lp.wait_died(10.0) is not None, "the death went unnoticed"
@@ -198,28 +212,15 @@ def test_the_reason_of_a_death_always_says_how_the_process_ended() -> None:
         assert "killed by SIGKILL" in got["snapshot"]["fault_log"][-1]["reason"]
         assert got["died"] == got["snapshot"]["fault"] == got["estop"]["fault"]
         assert lp.wait_secured(10.0)
-    finally:
-        proc.exit(-signal.SIGKILL)
-        reader.join(10.0)
-        evt_parent.close()
-        os.close(proc.sentinel)
 
 
 def test_a_process_that_exited_before_its_pipes_closed_is_faulted_not_gone() -> None:
     """The other order: the kernel reports the exit while the reader has not yet seen
     the pipes close. The console answers faulted from that moment (not 503 'not
     running'), and the reason names the signal once the pipes close."""
-    import multiprocessing
-
-    lp = LoopProcess({"falcon": "sim", "arm": "sim"})
-    proc = _DyingProcess()
-    evt_parent, evt_child = multiprocessing.Pipe(duplex=False)
-    lp._evt_parent, lp._proc, lp._ready = evt_parent, proc, True
-    lp._snapshot = {"t_s": 1.0, "status": "running", "fault_log": [], "notes": []}
-    reader = threading.Thread(target=lp._read_events, daemon=True)
-    reader.start()
     got: dict[str, Any] = {}
-    try:
+    with _dying_loop() as (lp, proc, evt_child):
+        lp._snapshot = {"t_s": 1.0, "status": "running", "fault_log": [], "notes": []}
         proc.exit(-signal.SIGKILL)  # exited; the pipes are still open
         assert lp.available and not lp.alive  # held as a fault, handed out
         asking = threading.Thread(target=lambda: got.update(snapshot=lp.snapshot()))
@@ -231,11 +232,6 @@ def test_a_process_that_exited_before_its_pipes_closed_is_faulted_not_gone() -> 
         assert got["snapshot"]["status"] == "faulted"
         assert "killed by SIGKILL" in got["snapshot"]["fault"], got
         assert lp.wait_secured(10.0)
-    finally:
-        proc.exit(-signal.SIGKILL)
-        reader.join(10.0)
-        evt_parent.close()
-        os.close(proc.sentinel)
 
 
 PARENT = textwrap.dedent(
