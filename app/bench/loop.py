@@ -17,7 +17,10 @@ from app.console.settings import Settings as ConsoleSettings
 
 
 def bench_loop(
-    duration_s: float = 10.0, spin_us: float | None = None, wait: str | None = None
+    duration_s: float = 10.0,
+    spin_us: float | None = None,
+    wait: str | None = None,
+    engine: str | None = None,
 ) -> dict[str, Any]:
     """The ``loop`` section: the console's own 1 kHz loop, in its own process, for ``duration_s``.
 
@@ -25,7 +28,9 @@ def bench_loop(
     default scene, simulated devices, the demo hand, every safety layer), with no
     web server attached; ``fuzzyforce bench --section console`` measures it while a
     browser-like client and an API hammer run. ``spin_us`` and ``wait``: the loop's
-    ``loop_spin_us`` and ``loop_wait`` instead of the defaults.
+    ``loop_spin_us`` and ``loop_wait`` instead of the defaults. ``engine``: another
+    engine class for the loop process (``"module:Class"``; :data:`FLOOR_ENGINE` ticks a
+    fixed workload instead of the control tick).
     """
     overrides: dict[str, Any] = {}
     if spin_us is not None:
@@ -33,7 +38,10 @@ def bench_loop(
     if wait is not None:
         overrides["loop_wait"] = wait
     settings = ConsoleSettings(viser=False, **overrides)
-    proc = ConsoleLoop(settings.loop_options())
+    options = settings.loop_options()
+    if engine is not None:
+        options["engine"] = engine
+    proc = ConsoleLoop(options)
     proc.start()
     windows: list[dict[str, Any]] = []
     try:
@@ -73,7 +81,9 @@ def bench_loop(
         "spin_us": settings.loop_spin_us,
         "wait": wait_mode(settings.loop_options()),
         "nap_us": settings.loop_nap_us,
-        "process": "the console's loop process (spawn), simulated devices, demo hand, no server",
+        "process": "the console's loop process (spawn), simulated devices, demo hand, no server"
+        if engine is None
+        else f"the console's loop process (spawn) ticking {engine}, no server",
         "whole_run": "jitter_*, late_1ms_pct and step_us_max: every tick of the run (warm-up "
         "included); step_us_p50/p99: the last ~second",
     }
@@ -121,14 +131,25 @@ def bench_sections(loop_s: float = 10.0) -> dict[str, Any]:
     return {"step": bench_step(), "loop": bench_loop(loop_s)}
 
 
+#: The engine of the machine's floor (:mod:`app.bench.floor`): the loop process
+#: ticking a fixed workload the size of a control tick.
+FLOOR_ENGINE = "app.bench.floor:FixedWorkEngine"
+
+
 def section_loop(opts: Any) -> dict[str, Any]:
     """``SECTIONS["loop"]`` for app/bench/cli.py: 10 s (1 s quick) with the default wait,
     then, in the same run for comparison, the sleeping wait with its 200 us spun tail
-    (``sleep_spin``: the default before the nap) and with plain sleep (``sleep_only``)."""
+    (``sleep_spin``: the default before the nap), plain sleep (``sleep_only``) and the
+    machine's floor (``floor``: the same loop process, default wait, ticking a fixed
+    workload instead of the control tick; see :mod:`app.bench.floor`)."""
+    from app.bench.floor import FLOOR_VERSION
+
     duration = 1.0 if bool(getattr(opts, "quick", False)) else 10.0
     out = bench_loop(duration_s=duration)
     out["sleep_spin"] = bench_loop(duration_s=duration, spin_us=200.0, wait="sleep")
     out["sleep_only"] = bench_loop(duration_s=duration, spin_us=0.0, wait="sleep")
+    out["floor"] = bench_loop(duration_s=duration, engine=FLOOR_ENGINE)
+    out["floor"]["floor_version"] = FLOOR_VERSION
     return out
 
 

@@ -136,6 +136,19 @@ TARGETS: tuple[Target, ...] = (
 )
 
 
+#: Figures reported beside the targets, with no target of their own: the reference
+#: workload (the machine's speed) and the machine's floor for a 1 kHz loop (the loop
+#: process ticking a fixed workload the size of a control tick, app/bench/floor.py):
+#: the part of the loop rows' tail that no change to the control tick can remove.
+REFERENCES: tuple[tuple[str, str, str], ...] = (
+    ("reference workload (the machine's speed)", "machine.reference_ms", "ms"),
+    ("floor: fixed-work tick p50, steady window", "loop.floor.steady.tick_work_us_p50", "us"),
+    ("floor: fixed-work tick p99, steady window", "loop.floor.steady.tick_work_us_p99", "us"),
+    ("floor: lateness p99, steady window", "loop.floor.steady.lateness_us_p99", "us"),
+    ("floor: ticks > 1 ms late, steady window", "loop.floor.steady.late_1ms_pct", "%"),
+)
+
+
 def _lookup(results: dict[str, Any], path: str) -> Any:
     node: Any = results
     for key in path.split("."):
@@ -147,9 +160,9 @@ def _lookup(results: dict[str, Any], path: str) -> Any:
 
 def target_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
     """One dict per target (``kind`` "target", ``what``, ``target``, ``value``, ``unit``,
-    ``pass``, ``from``), then the run's reference workload (``kind`` "reference",
-    ``machine.reference_ms``; no target: the figure that puts the others in proportion
-    across machines)."""
+    ``pass``, ``from``), then the figures reported beside them (``kind`` "reference",
+    :data:`REFERENCES`; no target): the run's reference workload, the figure that puts
+    the others in proportion across machines, and the loop's floor when it ran."""
     rows: list[dict[str, Any]] = []
     for t in TARGETS:
         raw = _lookup(results, t.path)
@@ -169,18 +182,21 @@ def target_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                 "from": t.path,
             }
         )
-    ref = _lookup(results, "machine.reference_ms")
-    rows.append(
-        {
-            "kind": "reference",
-            "what": "reference workload (the machine's speed)",
-            "target": "none: reported",
-            "value": ref,
-            "unit": "ms",
-            "pass": None,
-            "from": "machine.reference_ms",
-        }
-    )
+    for what, path, unit in REFERENCES:
+        raw = _lookup(results, path)
+        if path != "machine.reference_ms" and raw is None:
+            continue  # the floor comes with the loop section only
+        rows.append(
+            {
+                "kind": "reference",
+                "what": what,
+                "target": "none: reported",
+                "value": raw,
+                "unit": unit,
+                "pass": None,
+                "from": path,
+            }
+        )
     return rows
 
 

@@ -8,6 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from app.bench import cli as bench
@@ -242,3 +243,36 @@ def test_the_recording_section_pairs_its_phases_and_reads_them_against_the_noise
     assert fig["paired_diffs_us"] == [30.0, 10.0, -10.0]
     assert fig["lateness_us_p99_diff_paired_median"] == 10.0
     assert fig["off_phases_spread_us"] == 50.0
+
+
+def test_the_floor_engine_ticks_its_fixed_work_and_leaves_the_devices_alone() -> None:
+    from app.bench.floor import FixedWorkEngine, fixed_tick_work
+    from app.console.settings import Settings
+
+    engine = FixedWorkEngine(Settings(viser=False).loop_options())
+    try:
+
+        def no_exchange(*a: Any, **k: Any) -> Any:
+            raise AssertionError("the floor's tick must not exchange with a device")
+
+        engine.haptic.exchange = no_exchange  # type: ignore[method-assign]
+        engine.arm.read = no_exchange  # type: ignore[method-assign]
+        for i in range(5):
+            engine.tick(1e-3 * (i + 1), 1e-3)
+        assert engine.t_s == pytest.approx(5e-3)
+        assert engine.force_n.tolist() == [0.0, 0.0, 0.0]
+        rng = np.random.default_rng(1)
+        a, v = rng.normal(size=(3, 3)), rng.normal(size=3)
+        assert engine.floor_acc == fixed_tick_work(a, v, {})  # the fixed workload, not a step
+        assert engine.last is None
+        json.dumps(engine.snapshot())  # housekeeping works as in the real loop
+    finally:
+        engine.safe_stop()
+
+
+def test_the_loop_section_runs_the_floor_in_the_same_loop_process() -> None:
+    from app.bench import loop as bench_loop
+
+    fig = bench_loop.bench_loop(duration_s=0.5, engine=bench_loop.FLOOR_ENGINE)
+    assert fig["status"] == "running" and fig["ticks"] > 0
+    assert bench_loop.FLOOR_ENGINE in fig["process"]

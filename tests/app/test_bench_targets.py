@@ -87,3 +87,29 @@ def test_a_section_that_did_not_run_is_neither_pass_nor_fail() -> None:
     ]
     assert table["not_run"] == 4 and table["all_pass"] is False
     assert "not run" in format_rows(table["rows"])
+
+
+def test_the_loops_floor_is_reported_beside_the_targets_and_judges_nothing() -> None:
+    floor = {
+        "tick_work_us_p50": 80.0,
+        "tick_work_us_p99": 400.0,
+        "lateness_us_p99": 300.0,
+        "late_1ms_pct": 0.1,
+    }
+    res = _results()
+    res["loop"]["floor"] = {"steady": floor}
+    rows = target_rows(res)
+    refs = [r for r in rows if r["kind"] == "reference"]
+    assert [r["from"] for r in refs] == [
+        "machine.reference_ms",
+        "loop.floor.steady.tick_work_us_p50",
+        "loop.floor.steady.tick_work_us_p99",
+        "loop.floor.steady.lateness_us_p99",
+        "loop.floor.steady.late_1ms_pct",
+    ]
+    assert [r["value"] for r in refs[1:]] == [80.0, 400.0, 300.0, 0.1]
+    assert all(r["pass"] is None for r in refs)
+    # Figures far outside every loop target in the floor fail no row: it has no target.
+    table = summary(rows)
+    assert table["all_pass"] is True and table["failed"] == 0
+    assert "floor: fixed-work tick p99" in format_rows(rows)
