@@ -200,16 +200,10 @@ def test_the_console_section_hammers_a_real_console(tmp_path: Path) -> None:
     assert 0 < fig["view_delta_bytes_per_frame"] < fig["view_full_bytes_per_frame"]
 
 
-def test_the_recording_section_pairs_its_phases_and_reads_them_against_the_noise(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """The arithmetic of ``--section recording`` on a scripted loop: per-condition
-    medians, their difference, the rounds' paired differences, the off phases' spread."""
-    import app.bench.recording as rb
-    import app.recording.session as session
-
-    off_p99 = iter([100.0, 140.0, 90.0])
-    on_p99 = iter([130.0, 150.0, 80.0])
+def _scripted_recording_loop(block: Any) -> Any:
+    """A stand-in for RecordedLoop whose lateness histogram grows by ``block(paused, n)``
+    for the block just run (``paused``: the recording's state since the last read; ``n``:
+    the block's number)."""
 
     class Rec:
         def __init__(self) -> None:
@@ -222,6 +216,10 @@ def test_the_recording_section_pairs_its_phases_and_reads_them_against_the_noise
     class Loop:
         def __init__(self, options: Any, directory: str) -> None:
             self.recorder = Rec()
+            self.cum = np.zeros(2001, np.int64)
+            self.mode: bool | None = None
+            self.blocks = 0
+            self.kinds: list[str] = []
 
         def start(self, timeout_s: float) -> None:
             pass
@@ -229,20 +227,74 @@ def test_the_recording_section_pairs_its_phases_and_reads_them_against_the_noise
         def stop(self) -> None:
             pass
 
-        def snapshot(self) -> dict[str, Any]:
-            late = next(off_p99 if self.recorder.paused else on_p99, 0.0)
-            return {"status": "running", "loop": {"lateness_us_p99_window": late}}
+        def command(self, kind: str) -> dict[str, Any]:
+            self.kinds.append(kind)
+            if self.mode is not None:
+                for k, n in block(self.mode, self.blocks).items():
+                    self.cum[k] += n
+                self.blocks += 1
+            self.mode = self.recorder.paused
+            nz = np.flatnonzero(self.cum)
+            return {
+                "ticks": int(self.cum.sum()),
+                "bin_us": 10.0,
+                "size": 2001,
+                "bins": [[int(k), int(self.cum[k])] for k in nz],
+            }
 
-    monkeypatch.setattr(session, "RecordedLoop", Loop)
+        def snapshot(self) -> dict[str, Any]:
+            return {"status": "running", "loop": {}}
+
+    return Loop
+
+
+def test_the_recording_section_pools_each_conditions_blocks_from_the_loops_histogram(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The arithmetic of ``--section recording`` on a scripted loop: blocks alternate
+    off/on, each block's ticks go to its own condition, p99 is pooled per condition, and
+    the target asks the bootstrap interval's upper end to stay within 20 us."""
+    import app.bench.recording as rb
+    import app.recording.session as session
+
     monkeypatch.setattr(rb.time, "sleep", lambda s: None)
-    fig = rb.bench_recording(phase_s=0.0, rounds=3)
-    assert fig["phases_off_p99_us"] == [100.0, 140.0, 90.0]
-    assert fig["phases_on_p99_us"] == [130.0, 150.0, 80.0]
-    assert fig["lateness_us_p99_off"] == 100.0 and fig["lateness_us_p99_on"] == 130.0
-    assert fig["lateness_us_p99_diff"] == 30.0 and not fig["within_target"]
-    assert fig["paired_diffs_us"] == [30.0, 10.0, -10.0]
-    assert fig["lateness_us_p99_diff_paired_median"] == 10.0
-    assert fig["off_phases_spread_us"] == 50.0
+
+    # Off blocks: 98 ticks 20-30 us late, 2 ticks 400-410 us; on blocks 2 ticks at 430-440.
+    def plus30(paused: bool, n: int) -> dict[int, int]:
+        return {2: 98, 40: 2} if paused else {2: 98, 43: 2}
+
+    monkeypatch.setattr(session, "RecordedLoop", _scripted_recording_loop(plus30))
+    fig = rb.bench_recording(duration_s=2.0, block_s=0.2)  # 5 pairs
+    assert fig["pairs"] == 5 and fig["ticks_off"] == fig["ticks_on"] == 500
+    assert fig["lateness_us_p99_off"] == 410.0 and fig["lateness_us_p99_on"] == 440.0
+    assert fig["lateness_us_p99_diff"] == 30.0
+    assert fig["diff_ci95_us"] == [30.0, 30.0]  # every pair alike: no spread
+    assert not fig["within_target"]
+
+    # Recording adds 10 us in three pairs of five, nothing in two: within 20 us.
+    def mixed(paused: bool, n: int) -> dict[int, int]:
+        if paused:
+            return {2: 98, 40: 2}
+        return {2: 98, 41: 2} if (n // 2) % 5 < 3 else {2: 98, 40: 2}
+
+    monkeypatch.setattr(session, "RecordedLoop", _scripted_recording_loop(mixed))
+    fig = rb.bench_recording(duration_s=2.0, block_s=0.2)
+    low, high = fig["diff_ci95_us"]
+    assert 0.0 <= low <= fig["lateness_us_p99_diff"] <= high <= 10.0
+    assert fig["within_target"]
+
+
+def test_the_recording_sections_p99_is_the_loops_own() -> None:
+    from app.bench.recording import pooled_p99_us
+    from app.console.loop.engine import _LoopStats
+
+    stats = _LoopStats.create(1000)
+    rng = np.random.default_rng(3)
+    for late in rng.exponential(60e-6, size=5000):
+        stats.add(0.0, 1e-5, float(late))
+    assert pooled_p99_us(stats.late_hist, stats.LATE_BIN_US) == stats.lateness_us(0.99)
+    reply = stats.lateness_histogram()
+    assert reply["ticks"] == 5000 and sum(n for _, n in reply["bins"]) == 5000
 
 
 def test_the_floor_engine_ticks_its_fixed_work_and_leaves_the_devices_alone() -> None:

@@ -49,6 +49,19 @@ def test_loop_runs_and_publishes(loop: LoopProcess) -> None:
     assert loop.command("ping") == {"status": "running"}
 
 
+def test_the_lateness_histogram_counts_every_tick_between_two_reads(loop: LoopProcess) -> None:
+    first = loop.command("lateness_histogram")
+    time.sleep(0.2)
+    second = loop.command("lateness_histogram")
+    assert first["bin_us"] == 10.0 and first["size"] == 2001
+    for reply in (first, second):
+        assert sum(n for _, n in reply["bins"]) == reply["ticks"]
+        assert all(0 <= k < reply["size"] and n > 0 for k, n in reply["bins"])
+    assert second["ticks"] - first["ticks"] >= 100  # 0.2 s of ticks at 1 kHz, and more
+    snap = loop.snapshot()["loop"]
+    assert snap["ticks"] >= second["ticks"]
+
+
 def test_rules_edit_is_acknowledged_and_seen_at_once(loop: LoopProcess) -> None:
     before = loop.snapshot()["rules_version"]
     rb = RuleBase.default().to_dict()

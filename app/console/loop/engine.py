@@ -49,7 +49,16 @@ EXPLAIN_PERIOD_S = 0.1
 EXPLAIN_MAX_SAMPLES = 101
 
 #: Commands the child understands.
-COMMANDS = ("set_rules", "set_method", "set_params", "set_scene", "estop", "reset", "ping")
+COMMANDS = (
+    "set_rules",
+    "set_method",
+    "set_params",
+    "set_scene",
+    "estop",
+    "reset",
+    "ping",
+    "lateness_histogram",
+)
 
 #: Commands only a loop started with the ``chaos`` option understands (fault
 #: injection for soak tests, ``fuzzyforce serve --chaos``); any other loop refuses them
@@ -286,6 +295,19 @@ class _LoopStats:
         hist[k if k < last else last] += 1
         if late_us > 1000.0:
             self.late_1ms += 1
+
+    def lateness_histogram(self) -> dict[str, Any]:
+        """The whole run's lateness histogram so far: ``ticks``, ``bin_us`` and ``bins``, the
+        non-empty bins as ``[index, count]`` (bin k holds lateness in [k, k+1) bins, the
+        last bin everything later). Read between two ticks, so two reads bracket whole ticks."""
+        hist = self.late_hist
+        nz = np.flatnonzero(hist)
+        return {
+            "ticks": self.count,
+            "bin_us": self.LATE_BIN_US,
+            "size": int(hist.size),
+            "bins": [[int(k), int(hist[k])] for k in nz],
+        }
 
     def lateness_us(self, q: float, cumulative: NDArray[np.int64] | None = None) -> float:
         """The q-quantile (0..1) of tick lateness over the run, µs (upper bin edge).
@@ -570,6 +592,8 @@ class Engine:
         """Apply one command between two ticks; raises CommandError and changes nothing."""
         if kind == "ping":
             return {"status": self.status}
+        if kind == "lateness_histogram":
+            return self.stats.lateness_histogram()
         if kind == "inject_fault":
             return self.inject_fault(payload)
         if kind == "set_rules":
