@@ -12,8 +12,9 @@ Two pipes connect them:
   :data:`COMMANDS`. The child polls this pipe once per tick and applies a command
   between two steps, so a step never sees half an edit. Each command is answered
   with an acknowledgement.
-* events, child → parent: ``("progress", report)`` while it starts (importing,
-  assembling, compiling which kernel: :mod:`app.console.loop.startup`),
+* events, child → parent: ``("progress", report, activity)`` while it starts
+  (importing, assembling, compiling which kernel, and whether the assembling thread
+  is getting anywhere: :mod:`app.console.loop.startup`),
   ``("ready", snapshot)``, ``("snapshot", snapshot)`` at ``snapshot_hz``,
   ``("ack", id, ok, payload_or_reason, snapshot)``, ``("fatal", reason)``. A reader
   thread in the parent keeps only the latest snapshot. A successful edit's
@@ -37,12 +38,14 @@ a rejected edit changes nothing either way.
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import gc
 import itertools
 import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -80,6 +83,28 @@ def _terminated(signum: int, frame: Any) -> None:
 #: report (a fresh interpreter importing numpy, numba, fastapi's models, python-fcl:
 #: seconds on an idle machine, a minute or more on a loaded one).
 IMPORT_LIMIT_S = 300.0
+
+#: Seconds a starting loop process may go on reporting while the thread assembling its
+#: engine gets nowhere: no numba compile event (started or ended, nested ones too), no
+#: change of phase, kernel or count compiled, and less than :data:`STALL_CPU_S` of CPU
+#: time (its heartbeat thread repeats the report whatever that thread does, so a
+#: thread blocked on a lock or a pipe would otherwise be waited for for ever). A
+#: compilation, however long, uses CPU the whole time; a device that does not answer
+#: is its driver's to time out well within this.
+STALL_LIMIT_S = 120.0
+
+#: CPU seconds of the assembling thread that count as getting somewhere (a blocked
+#: thread uses none; one polling a device every few milliseconds gets there within
+#: :data:`STALL_LIMIT_S`, and is its driver's to time out).
+STALL_CPU_S = 0.1
+
+#: The signal on which a loop process writes every thread's stack to its stderr
+#: (:mod:`faulthandler`): sent to a start that is given up, just before it is killed,
+#: so that the server's log says where it was stuck.
+STACKS_SIGNAL = getattr(signal, "SIGUSR1", None)
+
+#: Seconds a start given up waits after :data:`STACKS_SIGNAL` for the stacks to be written.
+STACKS_WAIT_S = 0.5
 
 
 class LoopStartingError(LoopUnavailableError):
@@ -176,7 +201,7 @@ def _child_main(
     options: dict[str, Any],
     commands: multiprocessing.connection.Connection,
     events: multiprocessing.connection.Connection,
-    stop: Any,
+    stop: StopFlag,
 ) -> None:
     """Entry point of the loop process: assemble, announce, run until ``stop`` is set."""
     # Ctrl-C reaches the whole process group; the parent decides when the loop stops
@@ -185,9 +210,17 @@ def _child_main(
     # A stop while still compiling terminates the process (nothing is open yet); once
     # the devices are open, SIGTERM unwinds through safe_stop like any other way out.
     signal.signal(signal.SIGTERM, _terminated)
+    if STACKS_SIGNAL is not None:
+        # A diagnosis only (stderr may be closed or not a file): never a reason to fail.
+        with contextlib.suppress(Exception):
+            faulthandler.register(STACKS_SIGNAL, file=sys.stderr, all_threads=True)
     parent_pid = os.getppid()
+
+    def report(progress: dict[str, Any], activity: dict[str, Any]) -> None:
+        events.send(("progress", progress, activity))
+
     try:
-        with compile_progress(lambda report: events.send(("progress", report))):
+        with compile_progress(report):
             engine = _make_engine(options)
             _resume(engine, options.get("resume"))
         rules = engine.systems.to_dict()
@@ -225,7 +258,7 @@ def _run(
     options: dict[str, Any],
     commands: multiprocessing.connection.Connection,
     events: multiprocessing.connection.Connection,
-    stop: Any,
+    stop: StopFlag,
     parent_pid: int,
 ) -> None:
     """Announce the engine, then tick until ``stop`` is set or the parent goes away."""
@@ -412,6 +445,31 @@ def _recording_tap(spec: Any) -> Any:
     return EngineTap(SampleRing.attach(spec))
 
 
+class StopFlag:
+    """The server's request that the loop process stop: one byte of shared memory, no lock.
+
+    The loop reads it every tick, and a loop process can be killed at any instant
+    (SIGKILL, the OOM killer). A ``multiprocessing`` Event would not do: its
+    ``is_set`` holds a lock shared with the server for a few microseconds, a process
+    killed inside keeps it held for ever, and the server's next ``set`` (the stop
+    before a fresh loop process starts) then waits for ever. Nothing here can be
+    left held: setting and reading are single writes and reads of the byte.
+
+    Args:
+        ctx: the multiprocessing context whose shared memory holds the byte (it
+            travels to a spawned child as a file descriptor, like a pipe).
+    """
+
+    def __init__(self, ctx: Any) -> None:
+        self._byte = ctx.RawValue("b", 0)
+
+    def set(self) -> None:
+        self._byte.value = 1
+
+    def is_set(self) -> bool:
+        return bool(self._byte.value)
+
+
 class LoopProcess:
     """The server's handle on the control-loop child process.
 
@@ -427,7 +485,7 @@ class LoopProcess:
         self._proc: Any = None
         self._cmd_parent: multiprocessing.connection.Connection | None = None
         self._evt_parent: multiprocessing.connection.Connection | None = None
-        self._stop: Any = None
+        self._stop: StopFlag | None = None
         self._reader: threading.Thread | None = None
         self._lock = threading.Lock()
         self._send_lock = threading.Lock()
@@ -451,6 +509,11 @@ class LoopProcess:
         self._progress: dict[str, Any] = progress("importing", "the loop's modules")
         self._progress_t = 0.0
         self._reported = False
+        # The last report that showed the assembling thread getting somewhere (when,
+        # what it said, and that thread's activity then); see STALL_LIMIT_S.
+        self._advanced_t = 0.0
+        self._advanced: tuple[Any, ...] = ()
+        self._advanced_cpu_s: float | None = None
         self._estop_latched = False
         self._orphans: set[int] = set()  # commands sent while starting, answered unawaited
         #: Seconds from launch to the loop's first tick (None until it runs).
@@ -461,7 +524,7 @@ class LoopProcess:
 
     # ------------------------------------------------------------ lifecycle
 
-    def start(self, timeout_s: float = 60.0) -> None:
+    def start(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
         """Spawn the child and wait until it has assembled everything.
 
         Args:
@@ -471,12 +534,14 @@ class LoopProcess:
                 machine is waited for, a frozen child is not. Before its first
                 report (the interpreter importing the loop's modules) it has
                 :data:`IMPORT_LIMIT_S`.
+            stall_s: the longest its reports may go on while the thread assembling
+                the engine gets nowhere (see :data:`STALL_LIMIT_S`).
 
         Raises:
             LoopUnavailableError: the child failed to start (the reason is in the message).
         """
         self.launch()
-        self.wait_started(timeout_s)
+        self.wait_started(timeout_s, stall_s)
 
     def launch(self) -> None:
         """Spawn the child and return at once; :attr:`starting` until it runs."""
@@ -486,12 +551,14 @@ class LoopProcess:
         self._ready = False
         self._orphans = set()
         self.started_in_s = None
-        self._launched_t = self._progress_t = time.monotonic()
+        self._launched_t = self._progress_t = self._advanced_t = time.monotonic()
         self._progress = progress("importing", "the loop's modules")
         self._reported = False
+        self._advanced = ()
+        self._advanced_cpu_s = None
         cmd_child, self._cmd_parent = self._ctx.Pipe(duplex=False)
         self._evt_parent, evt_child = self._ctx.Pipe(duplex=False)
-        self._stop = self._ctx.Event()
+        self._stop = StopFlag(self._ctx)
         self._proc = self._ctx.Process(
             target=_child_main,
             args=(self.options, cmd_child, evt_child, self._stop),
@@ -506,31 +573,47 @@ class LoopProcess:
         self._reader = threading.Thread(target=self._read_events, name="loop-events", daemon=True)
         self._reader.start()
 
-    def wait_started(self, timeout_s: float = 60.0) -> None:
-        """Wait until the launched child runs, as long as it keeps reporting progress.
+    def wait_started(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
+        """Wait until the launched child runs, as long as it keeps reporting progress
+        and its reports show it getting somewhere (see :meth:`start` for the bounds).
+
+        A start given up is killed, after its threads' stacks were written to its
+        stderr (:data:`STACKS_SIGNAL`).
 
         Raises:
-            LoopUnavailableError: it failed, exited, or was silent for too long.
+            LoopUnavailableError: it failed, exited, was silent for too long, or was
+                stuck for too long while its heartbeat went on.
         """
 
         def over() -> bool:
             return self._ready or bool(self._fatal) or self._eof
 
-        limit_s = timeout_s
+        stuck = ""
         with self._cond:
             while not over():
+                now = time.monotonic()
                 limit_s = timeout_s if self._reported else max(timeout_s, IMPORT_LIMIT_S)
-                silent_s = time.monotonic() - self._progress_t
+                silent_s = now - self._progress_t
                 if silent_s >= limit_s:
+                    stuck = f"no progress for {limit_s:g} s (last: {describe(self._progress)})"
                     break
-                self._cond.wait_for(over, min(limit_s - silent_s, 1.0))
+                left_s = limit_s - silent_s
+                if self._reported:
+                    stalled_s = now - self._advanced_t
+                    if stalled_s >= stall_s:
+                        stuck = (
+                            f"stuck for {stall_s:g} s while {describe(self._progress)}: "
+                            "no kernel compiled, no change of phase, no work done; "
+                            "only its heartbeat went on"
+                        )
+                        break
+                    left_s = min(left_s, stall_s - stalled_s)
+                self._cond.wait_for(over, min(left_s, 1.0))
             ok = self._ready
         if self._fatal or self._eof or not ok:
-            reason = self._fatal or (
-                "the process exited"
-                if self._eof
-                else f"no progress for {limit_s:g} s (last: {describe(self._progress)})"
-            )
+            reason = self._fatal or ("the process exited" if self._eof else stuck)
+            if stuck and self._dump_stacks():
+                reason += "; its threads' stacks were asked for, on its stderr"
             self.stop()
             raise LoopUnavailableError(f"control loop failed to start: {reason}")
         with self._cond:  # a fault for a death before this start ends here
@@ -538,6 +621,22 @@ class LoopProcess:
             self._death_pending = False
             self._death_notes = []
             self._death_t = None
+
+    def _dump_stacks(self) -> bool:
+        """Have the starting child write every thread's stack to its stderr; whether asked.
+
+        The child registers the handler as soon as it runs its own code; one still
+        importing its modules is ended by the signal instead (it is killed next anyway).
+        """
+        proc = self._proc
+        if STACKS_SIGNAL is None or proc is None or proc.pid is None or not proc.is_alive():
+            return False
+        try:
+            os.kill(proc.pid, STACKS_SIGNAL)
+        except OSError:
+            return False
+        proc.join(STACKS_WAIT_S)  # written from the signal handler: at once unless frozen
+        return True
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Ask the child to zero the force, close the devices and exit; kill it if it hangs."""
@@ -549,7 +648,8 @@ class LoopProcess:
         if proc is None:
             return
         self._stopping = True
-        self._stop.set()
+        if self._stop is not None:
+            self._stop.set()
         if not self._ready and proc.is_alive():
             # Still compiling: nothing is open to zero or brake, so no need to wait for
             # a first tick (were the devices just opened, SIGTERM unwinds through safe_stop).
@@ -674,6 +774,7 @@ class LoopProcess:
                     self._progress = dict(msg[1])
                     self._progress_t = time.monotonic()
                     self._reported = True
+                    self._note_activity(msg[2] if len(msg) > 2 else {})
                 elif kind == "ack" and msg[1] in self._orphans:
                     self._orphans.discard(msg[1])
                     if len(msg) > 4 and msg[4] is not None:
@@ -709,6 +810,28 @@ class LoopProcess:
             self._cond.notify_all()
         if died:
             self._on_death(proc)
+
+    def _note_activity(self, activity: Mapping[str, Any]) -> None:
+        """A progress report arrived (lock held): did the assembling thread get anywhere
+        since the last one that did? (A repeated report with nothing new did not.)"""
+        report = self._progress
+        seen = (
+            report.get("phase"),
+            report.get("what"),
+            report.get("kernel"),
+            report.get("compiled"),
+            activity.get("events"),
+        )
+        cpu_s = activity.get("cpu_s")
+        worked = (
+            isinstance(cpu_s, (int, float))
+            and self._advanced_cpu_s is not None
+            and cpu_s - self._advanced_cpu_s >= STALL_CPU_S
+        )
+        if seen != self._advanced or worked:
+            self._advanced = seen
+            self._advanced_t = self._progress_t
+            self._advanced_cpu_s = float(cpu_s) if isinstance(cpu_s, (int, float)) else None
 
     def _mark_dead_locked(self) -> None:
         """Fault at once on a death (lock held); :meth:`_on_death` then says how it ended."""
@@ -921,9 +1044,10 @@ class LoopProcess:
                 out["set_method"] = {"method": snap["method"]}
         return out
 
-    def restart(self, timeout_s: float = 60.0) -> None:
+    def restart(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
         """Start a fresh loop process after the last one died, with the same options
-        and the edits in force when it died (scene, rules, params, method).
+        and the edits in force when it died (scene, rules, params, method); the bounds
+        on its start are :meth:`start`'s.
 
         Raises:
             LoopUnavailableError: it failed to start; the loop stays faulted, saying why.
@@ -936,7 +1060,7 @@ class LoopProcess:
             self.options["resume"] = self._edits_in_force()
             self.stop()
             try:
-                self.start(timeout_s)
+                self.start(timeout_s, stall_s)
             except LoopUnavailableError as exc:
                 with self._cond:
                     self._death = f"{death}; a fresh loop process failed to start: {exc}"

@@ -45,8 +45,19 @@ PHASES = ("importing", "assembling", "compiling")
 #: kernel reports no event of its own for tens of seconds on a loaded machine, nor
 #: does importing a large library), so a start that is slow is told from one that is
 #: frozen, which goes silent and is given up. A device that does not answer is its
-#: driver's to time out (it fails the start with the driver's reason).
+#: driver's to time out (it fails the start with the driver's reason). Since that
+#: thread beats whatever the assembling thread does, each report also carries the
+#: assembling thread's activity (:meth:`CompileReporter.activity`): a start whose
+#: assembly is stuck (blocked on a lock, say) while the beats go on is told apart too.
 HEARTBEAT_S = 1.0
+
+
+def _cpu_clock_of_this_thread() -> int | None:
+    """The CPU-time clock of the calling thread, for reading from another (None: none)."""
+    try:
+        return time.pthread_getcpuclockid(threading.get_ident())
+    except (AttributeError, OSError):  # not on this platform
+        return None
 
 
 def family_of(module: str) -> str:
@@ -76,26 +87,47 @@ class CompileReporter:
 
     A top-level compilation (a kernel called from Python) is reported when it
     starts; the current report is refreshed every :data:`HEARTBEAT_S`
-    (:meth:`beat`), so a long compilation or import still shows progress. ``send`` errors
-    (the server went away) are ignored here: the loop process notices that itself.
-    Thread-safe (the beats come from another thread).
+    (:meth:`beat`), so a long compilation or import still shows progress. Each
+    report goes with the assembling thread's :meth:`activity` (``send(report,
+    activity)``). ``send`` errors (the server went away) are ignored here: the loop
+    process notices that itself. Thread-safe (the beats come from another thread).
+
+    Built on the thread that assembles the engine: the thread whose CPU time
+    :meth:`activity` reads.
     """
 
-    def __init__(self, send: Callable[[dict[str, Any]], None], clock: Any = time.monotonic):
+    def __init__(
+        self,
+        send: Callable[[dict[str, Any], dict[str, Any]], None],
+        clock: Any = time.monotonic,
+    ):
         self._send = send
         self._clock = clock
         self._lock = threading.Lock()
         self._depth = 0
         self._last_s = -float("inf")
+        self._worker_clock = _cpu_clock_of_this_thread()
         self.compiled = 0
+        #: numba compile events seen, started and ended, nested ones too.
+        self.events = 0
         self.current: dict[str, Any] = progress("assembling", "the scene, rules and devices")
+
+    def activity(self) -> dict[str, Any]:
+        """What the assembling thread has done so far: ``events`` (numba compile events,
+        started or ended, nested ones too) and ``cpu_s`` (its CPU time, seconds; None
+        where a thread's CPU time cannot be read). Neither moves while it is blocked."""
+        cpu_s = None
+        if self._worker_clock is not None:
+            with contextlib.suppress(OSError):
+                cpu_s = time.clock_gettime(self._worker_clock)
+        return {"events": self.events, "cpu_s": cpu_s}
 
     def report(self, report: dict[str, Any]) -> None:
         with self._lock:
             self.current = report
             self._last_s = self._clock()
             with contextlib.suppress(OSError, ValueError):
-                self._send(dict(report))
+                self._send(dict(report), self.activity())
 
     def beat(self) -> None:
         """Refresh the current report if it is due."""
@@ -104,6 +136,7 @@ class CompileReporter:
 
     def on_start(self, event: Any) -> None:
         self._depth += 1
+        self.events += 1
         fn = getattr(event.data.get("dispatcher"), "py_func", None)
         name = getattr(fn, "__name__", "?")
         if self._depth == 1:
@@ -114,6 +147,7 @@ class CompileReporter:
 
     def on_end(self, event: Any) -> None:
         self._depth = max(0, self._depth - 1)
+        self.events += 1
         if self._depth == 0:
             self.compiled += 1
             self.report(progress("assembling", "the scene, rules and devices", "", self.compiled))
@@ -122,8 +156,13 @@ class CompileReporter:
 
 
 @contextlib.contextmanager
-def compile_progress(send: Callable[[dict[str, Any]], None]) -> Iterator[CompileReporter]:
-    """Report numba's compilations to ``send`` while the block runs (none without numba)."""
+def compile_progress(
+    send: Callable[[dict[str, Any], dict[str, Any]], None],
+) -> Iterator[CompileReporter]:
+    """Report numba's compilations to ``send`` while the block runs (none without numba).
+
+    Entered on the thread that then assembles the engine (see :class:`CompileReporter`).
+    """
     reporter = CompileReporter(send)
     reporter.report(reporter.current)
     try:
