@@ -153,3 +153,43 @@ def test_a_slow_assembly_that_works_is_waited_for_past_the_stall_bound() -> None
         assert lp.alive
     finally:
         lp.stop()
+
+
+def test_a_reader_lagging_behind_a_restart_leaves_the_fresh_process_alone(
+    loop: LoopProcess,
+) -> None:
+    # The dead process's event reader is held up (in a listener) until the restart has
+    # launched the fresh process; when it gets going again, the fresh start goes on.
+    armed, held, release = threading.Event(), threading.Event(), threading.Event()
+
+    def listener(msg: tuple[Any, ...]) -> None:
+        if msg[0] == "snapshot" and armed.is_set():
+            armed.clear()
+            held.set()
+            release.wait(240.0)
+
+    loop.on_event = listener
+    armed.set()
+    assert held.wait(60.0)
+    old = loop._proc
+    assert old is not None and old.pid is not None
+    os.kill(old.pid, signal.SIGKILL)
+    old.join(10.0)
+    assert loop.snapshot()["status"] == "faulted"  # seen exited, its pipes not yet read
+    outcome: list[Any] = []
+
+    def reset() -> None:
+        try:
+            outcome.append(loop.reset())
+        except Exception as exc:
+            outcome.append(exc)
+
+    resetting = threading.Thread(target=reset, daemon=True)
+    resetting.start()
+    try:
+        _wait(lambda: loop._proc is not None and loop._proc is not old, 240.0)
+    finally:
+        release.set()
+    resetting.join(240.0)
+    assert outcome == [{"status": "running"}]
+    assert loop.snapshot()["status"] == "running"

@@ -137,6 +137,13 @@ def _exit_reason(exitcode: int | None) -> str:
 EXIT_STATUS_WAIT_S = 0.5
 
 
+#: Seconds a restart waits for the reader of the dead loop process to finish (it has
+#: made the devices safe by then: braking an NXT takes up to
+#: :data:`app.console.loop.devices.BRAKE_GIVE_UP_S` after finding the brick), so
+#: that the fresh process does not open them meanwhile.
+SECURED_WAIT_S = 10.0
+
+
 #: Housekeeping (a snapshot, a command) starts only with at least this much time left
 #: before the next tick's deadline, seconds: a snapshot costs ~0.1 ms, more under load.
 HOUSEKEEPING_S = 4e-4
@@ -767,6 +774,8 @@ class LoopProcess:
                 except Exception as exc:  # a listener's bug must not stop the events
                     log.warning("loop event listener failed: %r", exc)
             with self._cond:
+                if self._replaced(proc):
+                    break
                 if kind == "snapshot":
                     self._snapshot = msg[1]
                     self._snapshots_seen += 1
@@ -802,14 +811,22 @@ class LoopProcess:
                     self._fatal = msg[1]
                 self._cond.notify_all()
         with self._cond:
-            died = self._ready and not self._stopping
-            self._ready = False
-            self._eof = True
+            # A reader that lagged behind a restart (its process already replaced by a
+            # fresh one) must not mark the fresh one exited or not ready.
+            replaced = self._replaced(proc)
+            died = not replaced and self._ready and not self._stopping
+            if not replaced:
+                self._ready = False
+                self._eof = True
             if died:  # faulted at once (never 'not running' in between); why follows
                 self._mark_dead_locked()
             self._cond.notify_all()
         if died:
             self._on_death(proc)
+
+    def _replaced(self, proc: Any) -> bool:
+        """A fresh process was launched since ``proc`` (lock held)."""
+        return self._proc is not None and self._proc is not proc
 
     def _note_activity(self, activity: Mapping[str, Any]) -> None:
         """A progress report arrived (lock held): did the assembling thread get anywhere
@@ -1058,6 +1075,8 @@ class LoopProcess:
                 return  # another caller restarted it meanwhile
             # The fresh process starts from the edits in force, not the start-up files.
             self.options["resume"] = self._edits_in_force()
+            if self._reader is not None:
+                self._reader.join(SECURED_WAIT_S)
             self.stop()
             try:
                 self.start(timeout_s, stall_s)
