@@ -21,6 +21,7 @@ from gated_engine import gated_options
 from live import ServerThread, free_port
 
 from app.console.loop import LoopProcess, LoopUnavailableError
+from app.console.loop.startup import HEARTBEAT_S
 from app.console.settings import Settings
 
 #: Modules that take a second or more to import between them; none is needed to list
@@ -133,10 +134,17 @@ def test_the_loop_says_what_it_compiles_and_takes_only_an_estop_meanwhile(
         loop.stop()
 
 
+#: The silence limit the start is held against in the test below: a safe multiple of the
+#: loop process's heartbeat on a loaded machine (a beat late by a second or two is still
+#: well inside it), and the hold is longer than the limit by more than the limit again.
+SILENCE_LIMIT_S = 4.0 * HEARTBEAT_S
+HOLD_S = 2.25 * SILENCE_LIMIT_S
+
+
 @pytest.mark.parametrize("hold", ["compiling", "assembling"])
 def test_the_start_waits_as_long_as_the_loop_process_reports(tmp_path: Path, hold: str) -> None:
-    # Held for 20 s, in one compilation (a large kernel in LLVM on a loaded machine
-    # reports no event of its own) or outside any: longer than the 8-s silence limit,
+    # Held for HOLD_S, in one compilation (a large kernel in LLVM on a loaded machine
+    # reports no event of its own) or outside any: more than twice the silence limit,
     # and still waited for, since the loop process repeats its report while it works.
     # (The clock starts once the child reports: how long its interpreter takes to
     # import is the machine's load.)
@@ -147,10 +155,10 @@ def test_the_start_waits_as_long_as_the_loop_process_reports(tmp_path: Path, hol
         _wait(lambda: loop._reported)
         if hold == "compiling":
             _wait(lambda: loop.startup()["kernel"] == "gate_kernel")
-        threading.Timer(20.0, gate.touch).start()
+        threading.Timer(HOLD_S, gate.touch).start()
         t0 = time.monotonic()
-        loop.wait_started(timeout_s=8.0)
-        assert time.monotonic() - t0 >= 19.5
+        loop.wait_started(timeout_s=SILENCE_LIMIT_S)
+        assert time.monotonic() - t0 >= HOLD_S - 0.5
         assert loop.alive
     finally:
         loop.stop()
