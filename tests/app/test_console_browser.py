@@ -82,6 +82,51 @@ def launch(p: Any) -> Any:
     return p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
 
 
+@pytest.fixture(scope="module")
+def _shared_chromium() -> Iterator[Any]:
+    """One chromium for the tests here (launching it is seconds on a loaded machine)."""
+    with playwright_sync.sync_playwright() as p:
+        browser = launch(p)
+        yield browser
+        browser.close()
+
+
+class Pages:
+    """A test's pages in the shared chromium, each in its own fresh context (no cookies,
+    storage or cache from another page or test, as ``Browser.new_page`` gives), all
+    closed when the test's ``with`` block ends or the test does."""
+
+    def __init__(self, browser: Any) -> None:
+        self._browser = browser
+        self._pages: list[Any] = []
+
+    def new_page(self, **kwargs: Any) -> Any:
+        page = self._browser.new_page(**kwargs)
+        self._pages.append(page)
+        return page
+
+    def close(self) -> None:
+        while self._pages:
+            page = self._pages.pop()
+            if not page.is_closed():
+                page.close()
+
+    def __enter__(self) -> Pages:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@pytest.fixture
+def chromium(_shared_chromium: Any) -> Iterator[Pages]:
+    pages = Pages(_shared_chromium)
+    try:
+        yield pages
+    finally:
+        pages.close()
+
+
 def loopback_only(page: Any) -> list[str]:
     """Abort every request that leaves 127.0.0.1 (a lab without internet); returns them."""
     blocked: list[str] = []
@@ -118,16 +163,18 @@ def wait_for(pred: Any, timeout_s: float = 30.0) -> Any:
     return pred()
 
 
-def test_console_edits_reach_the_loop(base_url: str) -> None:
+def test_console_edits_reach_the_loop(base_url: str, chromium: Pages) -> None:
     api = _api(base_url)
     table1 = api.get("/api/rules").json()
     assert table1 == RuleBase.default().to_dict()
     ARTIFACTS.mkdir(exist_ok=True)
-    with playwright_sync.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+    with chromium as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        # The edits first, without the 3D view (as the other page tests): its software
+        # renderer takes the two cores, and each edit then waits tens of seconds for one.
+        page.route("**/viser/**", lambda route: route.abort())
         page.goto(base_url + "/")
         page.wait_for_function(
             "document.getElementById('status').dataset.status === 'running'", timeout=20_000
@@ -184,9 +231,21 @@ def test_console_edits_reach_the_loop(base_url: str) -> None:
         assert api.get("/api/rules").json() == rules2
         assert api.get("/api/state").json()["rules_version"] == version
 
-        # The 3D view is live through the same origin: viser's client drew a canvas.
+        # The 3D view is live through the same origin: viser's client drew a canvas. The
+        # page reloaded with it shows the edited rule base (the server's).
+        page.unroute("**/viser/**")
+        page.reload()
+        page.wait_for_function(
+            "document.getElementById('status').dataset.status === 'running'", timeout=60_000
+        )
+        page.wait_for_function(
+            '(v) => document.querySelector(\'select[data-d="very_low"][data-v="low"]\')'
+            "?.value === v",
+            arg=biggest,
+            timeout=30_000,
+        )
         frame = page.frame_locator("#viser")
-        frame.locator("canvas").first.wait_for(timeout=20_000)
+        frame.locator("canvas").first.wait_for(timeout=60_000)
         time.sleep(2.0)  # let the software renderer draw a few frames for the picture
         page.screenshot(path=str(ARTIFACTS / "console.png"))
         browser.close()
@@ -199,14 +258,13 @@ def _start(port: int) -> ServerThread:
     return ServerThread(Settings(port=port, viser=False, scene="demo")).start()
 
 
-def test_pages_share_one_state_and_reconnect_after_a_restart() -> None:
+def test_pages_share_one_state_and_reconnect_after_a_restart(chromium: Pages) -> None:
     port = free_port()
     srv = _start(port)
     url = f"http://127.0.0.1:{port}/"
     cell = 'select[data-d="high"][data-v="high"]'
     try:
-        with playwright_sync.sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        with chromium as browser:
             pages = [browser.new_page(viewport={"width": 1000, "height": 700}) for _ in range(2)]
             for page in pages:
                 page.route("**/viser/**", lambda route: route.abort())  # no 3D view needed
@@ -245,9 +303,8 @@ def test_pages_share_one_state_and_reconnect_after_a_restart() -> None:
         srv.stop()
 
 
-def test_api_docs_render_without_the_internet(base_url: str) -> None:
-    with playwright_sync.sync_playwright() as p:
-        browser = launch(p)
+def test_api_docs_render_without_the_internet(base_url: str, chromium: Pages) -> None:
+    with chromium as browser:
         page = browser.new_page()
         blocked = loopback_only(page)
         errors: list[str] = []
@@ -357,9 +414,8 @@ def test_a_scene_swap_redraws_every_part_of_the_view(console: ServerThread) -> N
         assert np.allclose(handles[f"/task/areas/{name}/label"].position, LABEL_OFFSET_M)
 
 
-def _open(p: Any, base_url: str, viser: bool = False) -> tuple[Any, Any, list[str]]:
+def _open(browser: Pages, base_url: str, viser: bool = False) -> tuple[Any, Any, list[str]]:
     """A page on the console, its status running and its rule table drawn."""
-    browser = launch(p)
     page = browser.new_page(viewport={"width": 1280, "height": 900})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
@@ -378,13 +434,13 @@ def _points(page: Any) -> list[dict[str, Any]]:
     return [] if not raw else list(__import__("json").loads(raw))
 
 
-def test_operating_points_follow_the_simulated_hand(base_url: str) -> None:
+def test_operating_points_follow_the_simulated_hand(base_url: str, chromium: Pages) -> None:
     """The Fig. 9 surface marks each component axis's (distance, speed) from the loop's
     snapshot; as the scripted hand moves the arm, the marks move; the viewer shows the
     firing strengths behind the same inputs."""
     api = _api(base_url)
-    with playwright_sync.sync_playwright() as p:
-        browser, page, errors = _open(p, base_url)
+    with chromium as browser:
+        _, page, errors = _open(browser, base_url)
         page.wait_for_function(
             "(document.getElementById('surface').dataset.points || '').length > 2",
             timeout=30_000,
@@ -426,13 +482,15 @@ def test_operating_points_follow_the_simulated_hand(base_url: str) -> None:
     api.close()
 
 
-def test_an_override_edited_in_the_page_changes_only_its_axis(base_url: str) -> None:
+def test_an_override_edited_in_the_page_changes_only_its_axis(
+    base_url: str, chromium: Pages
+) -> None:
     api = _api(base_url)
     api.post("/api/rules/reset")
     table1 = api.get("/api/rules").json()
     key, comp, axis = "forearm.y", "forearm", 1
-    with playwright_sync.sync_playwright() as p:
-        browser, page, errors = _open(p, base_url)
+    with chromium as browser:
+        _, page, errors = _open(browser, base_url)
         page.select_option("#system-select", key)
         page.click("#copy-override")
         rules = wait_for(lambda: (r := api.get("/api/rules").json()).get("overrides") and r)
@@ -493,13 +551,13 @@ def test_an_override_edited_in_the_page_changes_only_its_axis(base_url: str) -> 
     api.close()
 
 
-def test_undo_redo_diff_and_the_cost_limit(base_url: str) -> None:
+def test_undo_redo_diff_and_the_cost_limit(base_url: str, chromium: Pages) -> None:
     api = _api(base_url)
     api.post("/api/rules/reset")
     table1 = api.get("/api/rules").json()
     cell = 'select[data-d="high"][data-v="high"]'
-    with playwright_sync.sync_playwright() as p:
-        browser, page, errors = _open(p, base_url)
+    with chromium as browser:
+        _, page, errors = _open(browser, base_url)
         page.wait_for_function("document.getElementById('diff').dataset.count === '0'")
         other = next(t for t in table1["spread"]["terms"] if t != table1["rules"]["high"]["high"])
         page.select_option(cell, other)
@@ -578,7 +636,7 @@ window.WebSocket = class extends Native {
 
 
 def test_an_input_being_typed_in_survives_the_reload_after_the_pages_own_edit(
-    base_url: str,
+    base_url: str, chromium: Pages
 ) -> None:
     """The state stream announces the page's own edit (a new rules version) after the
     edit's answer, later on a loaded machine; the rule base the page then re-reads is
@@ -589,8 +647,7 @@ def test_an_input_being_typed_in_survives_the_reload_after_the_pages_own_edit(
     table1 = api.get("/api/rules").json()
     cell = 'select[data-d="high"][data-v="high"]'
     points = 'input[data-var="spread"][data-key="points"]'
-    with playwright_sync.sync_playwright() as p:
-        browser = launch(p)
+    with chromium as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 900})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
@@ -634,10 +691,10 @@ def test_an_input_being_typed_in_survives_the_reload_after_the_pages_own_edit(
     api.post("/api/rules/reset")
 
 
-def test_space_bar_is_the_emergency_stop(base_url: str) -> None:
+def test_space_bar_is_the_emergency_stop(base_url: str, chromium: Pages) -> None:
     api = _api(base_url)
-    with playwright_sync.sync_playwright() as p:
-        browser, page, errors = _open(p, base_url)
+    with chromium as browser:
+        _, page, errors = _open(browser, base_url)
         assert "space" in page.inner_text("#estop")
         assert page.locator("#banner").is_hidden()
         page.locator("#rule-table select").first.focus()  # focus on a control, not the body
@@ -653,15 +710,14 @@ def test_space_bar_is_the_emergency_stop(base_url: str) -> None:
     api.close()
 
 
-def test_sign_in_form_when_no_token_cookie_is_set() -> None:
+def test_sign_in_form_when_no_token_cookie_is_set(chromium: Pages) -> None:
     from pydantic import SecretStr
 
     token = "browser-sign-in-token-0123456789"
     settings = Settings(
         port=free_port(), viser=False, scene="demo", auth="on", token=SecretStr(token)
     )
-    with ServerThread(settings) as srv, playwright_sync.sync_playwright() as p:
-        browser = launch(p)
+    with ServerThread(settings) as srv, chromium as browser:
         page = browser.new_page()
         page.goto(srv.url + "/")
         page.wait_for_selector("#login", timeout=10_000)
@@ -763,7 +819,9 @@ def _screen(cam: Any, canvas_px: tuple[float, float, float, float], p: Any) -> t
 
 
 @pytest.mark.slow
-def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerThread) -> None:
+def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(
+    console: ServerThread, chromium: Pages
+) -> None:
     """A real drag in Chromium: the pointer presses on the obstacle's gizmo in the 3D view
     and lifts it; viser's client sends the new pose and the loop's scene follows. The arm
     is held still meanwhile (emergency stop: braked, the distances held); after the
@@ -802,8 +860,7 @@ def test_a_mouse_drag_of_the_gizmo_changes_the_loops_distances(console: ServerTh
         assert api.post("/api/estop").status_code == 200
         assert wait_for(lambda: api.get("/api/state").json()["status"] == "estopped")
         assert wait_for(lambda: set(getattr(scene3d, "_frames", {})) == {"ball"})
-        with playwright_sync.sync_playwright() as p:
-            browser = launch(p)
+        with chromium as browser:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             # This page's viser client, not one a page of an earlier test left behind.
             earlier = set(scene3d.server.get_clients())
