@@ -105,16 +105,27 @@ def test_console_drives_the_simulated_brick_through_nxt_python(brick_port: int) 
         assert arm["state"] == "connected", arm
         assert first["status"] == "running"
         # The demo hand keeps moving, so the arm's measured angles (read back over
-        # the socket from the brick's tachos) change over a few seconds.
+        # the socket from the brick's tachos) change within a few seconds; the console
+        # shows each device's measured rate: the NXT driver's servo loop.
         q0 = first["q_measured"]
-        time.sleep(3.0)
+
+        def moved(s: dict[str, Any]) -> float:
+            return max(abs(a - b) for a, b in zip(s["q_measured"], q0, strict=True))
+
+        def servo_hz(s: dict[str, Any]) -> float:
+            arm = next(d for d in s["devices"] if d["kind"] == "arm")
+            return float(arm["rates_hz"].get("servo", 0.0))
+
+        deadline = time.monotonic() + 30.0
         later = _state(base)
-        moved = max(abs(a - b) for a, b in zip(later["q_measured"], q0, strict=True))
-        assert moved > 0.01, (q0, later["q_measured"])
+        while time.monotonic() < deadline and not (
+            moved(later) > 0.01 and later["loop"]["rate_hz"] > 100.0 and servo_hz(later) > 10.0
+        ):
+            time.sleep(0.2)
+            later = _state(base)
+        assert moved(later) > 0.01, (q0, later["q_measured"])
         assert later["loop"]["rate_hz"] > 100.0
-        # The console shows each device's measured rate: the NXT driver's servo loop.
-        later_arm = next(d for d in later["devices"] if d["kind"] == "arm")
-        assert later_arm["rates_hz"].get("servo", 0.0) > 10.0, later_arm
+        assert servo_hz(later) > 10.0, later["devices"]
     finally:
         out = _stop(serve)
     assert serve.returncode == 0, out
