@@ -124,12 +124,13 @@ def test_a_restart_stuck_in_assembly_is_given_up_and_leaves_the_loop_faulted_say
     loop: LoopProcess,
 ) -> None:
     loop.options["engine"] = STUCK  # the next process built gets stuck
+    loop.stall_s = 3.0
     pid = loop.pid
     assert pid is not None
     os.kill(pid, signal.SIGKILL)
     assert loop.wait_died(5.0) is not None
     with pytest.raises(LoopUnavailableError, match="stuck for 3 s while assembling"):
-        loop.restart(timeout_s=60.0, stall_s=3.0)
+        loop.restart(timeout_s=60.0)
     assert loop.pid is None  # the stuck process was killed
     snap = loop.snapshot()
     assert snap["status"] == "faulted" and snap["device_force"] == [0.0, 0.0, 0.0]

@@ -525,13 +525,15 @@ class LoopProcess:
         self._orphans: set[int] = set()  # commands sent while starting, answered unawaited
         #: Seconds from launch to the loop's first tick (None until it runs).
         self.started_in_s: float | None = None
+        #: The stall bound of every start, restarts included (see :data:`STALL_LIMIT_S`).
+        self.stall_s = STALL_LIMIT_S
         #: Called with every event message from the child, on the reader thread
         #: (a recording listens here); it must not block.
         self.on_event: Callable[[tuple[Any, ...]], None] | None = None
 
     # ------------------------------------------------------------ lifecycle
 
-    def start(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
+    def start(self, timeout_s: float = 60.0, stall_s: float | None = None) -> None:
         """Spawn the child and wait until it has assembled everything.
 
         Args:
@@ -542,7 +544,7 @@ class LoopProcess:
                 report (the interpreter importing the loop's modules) it has
                 :data:`IMPORT_LIMIT_S`.
             stall_s: the longest its reports may go on while the thread assembling
-                the engine gets nowhere (see :data:`STALL_LIMIT_S`).
+                the engine gets nowhere (None: :attr:`stall_s`; see :data:`STALL_LIMIT_S`).
 
         Raises:
             LoopUnavailableError: the child failed to start (the reason is in the message).
@@ -580,7 +582,7 @@ class LoopProcess:
         self._reader = threading.Thread(target=self._read_events, name="loop-events", daemon=True)
         self._reader.start()
 
-    def wait_started(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
+    def wait_started(self, timeout_s: float = 60.0, stall_s: float | None = None) -> None:
         """Wait until the launched child runs, as long as it keeps reporting progress
         and its reports show it getting somewhere (see :meth:`start` for the bounds).
 
@@ -595,6 +597,8 @@ class LoopProcess:
         def over() -> bool:
             return self._ready or bool(self._fatal) or self._eof
 
+        if stall_s is None:
+            stall_s = self.stall_s
         stuck = ""
         with self._cond:
             while not over():
@@ -1061,10 +1065,10 @@ class LoopProcess:
                 out["set_method"] = {"method": snap["method"]}
         return out
 
-    def restart(self, timeout_s: float = 60.0, stall_s: float = STALL_LIMIT_S) -> None:
+    def restart(self, timeout_s: float = 60.0) -> None:
         """Start a fresh loop process after the last one died, with the same options
         and the edits in force when it died (scene, rules, params, method); the bounds
-        on its start are :meth:`start`'s.
+        on its start are :meth:`start`'s (its stall bound: :attr:`stall_s`).
 
         Raises:
             LoopUnavailableError: it failed to start; the loop stays faulted, saying why.
@@ -1079,7 +1083,7 @@ class LoopProcess:
                 self._reader.join(SECURED_WAIT_S)
             self.stop()
             try:
-                self.start(timeout_s, stall_s)
+                self.start(timeout_s)  # (a subclass's start may take only that)
             except LoopUnavailableError as exc:
                 with self._cond:
                     self._death = f"{death}; a fresh loop process failed to start: {exc}"
