@@ -34,6 +34,7 @@ from app.recording.ring import (
     SampleRing,
 )
 from app.recording.writer import McapSession, RecordingError, SessionConfig
+from app.stop_flag import StopFlag
 
 #: Rows taken from the ring at a time: small enough that the flush and the size limit
 #: are looked at every half second or so even when the writer is behind.
@@ -212,7 +213,8 @@ class Recorder:
             ctx = multiprocessing.get_context("spawn")
             self._events: Any = ctx.Queue()
             self._report: Any = ctx.Queue()
-            self._stop: Any = ctx.Event()
+            # A lock-free flag: a writer killed while reading it leaves nothing held.
+            self._stop: Any = StopFlag(ctx)
             self._ctx: Any = ctx
         else:
             self._events = queue.Queue()

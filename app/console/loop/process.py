@@ -69,6 +69,7 @@ from app.console.loop.watchdogs import (
     WallClock,
     log,
 )
+from app.stop_flag import StopFlag
 
 
 class LoopUnavailableError(RuntimeError):
@@ -450,31 +451,6 @@ def _recording_tap(spec: Any) -> Any:
     from app.recording.ring import EngineTap, SampleRing
 
     return EngineTap(SampleRing.attach(spec))
-
-
-class StopFlag:
-    """The server's request that the loop process stop: one byte of shared memory, no lock.
-
-    The loop reads it every tick, and a loop process can be killed at any instant
-    (SIGKILL, the OOM killer). A ``multiprocessing`` Event would not do: its
-    ``is_set`` holds a lock shared with the server for a few microseconds, a process
-    killed inside keeps it held for ever, and the server's next ``set`` (the stop
-    before a fresh loop process starts) then waits for ever. Nothing here can be
-    left held: setting and reading are single writes and reads of the byte.
-
-    Args:
-        ctx: the multiprocessing context whose shared memory holds the byte (it
-            travels to a spawned child as a file descriptor, like a pipe).
-    """
-
-    def __init__(self, ctx: Any) -> None:
-        self._byte = ctx.RawValue("b", 0)
-
-    def set(self) -> None:
-        self._byte.value = 1
-
-    def is_set(self) -> bool:
-        return bool(self._byte.value)
 
 
 class LoopProcess:
