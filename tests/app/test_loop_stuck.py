@@ -8,12 +8,12 @@ import os
 import signal
 import threading
 import time
-import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from kills import killed_while_checking
 from stuck_engine import SPEC as STUCK
 
 from app.console.loop import LoopProcess, LoopUnavailableError
@@ -53,22 +53,6 @@ def loop() -> Iterator[LoopProcess]:
         lp.stop()
 
 
-def _killed_while_checking(stop: Any) -> None:
-    """Fork a process that checks ``stop`` as the loop does, without pause, and SIGKILL it."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # forking a threaded process
-        pid = os.fork()
-    if pid == 0:
-        try:
-            while not stop.is_set():
-                pass
-        finally:
-            os._exit(0)
-    time.sleep(0.02)
-    os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
-
-
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="stand-ins are forked")
 def test_a_loop_process_killed_while_it_checks_the_stop_flag_still_restarts(
     loop: LoopProcess,
@@ -76,7 +60,7 @@ def test_a_loop_process_killed_while_it_checks_the_stop_flag_still_restarts(
     # The loop process checks the flag every tick; a SIGKILL may land inside the check.
     # Stand-ins with the same flag are killed inside it for sure, many times over.
     for _ in range(KILLS):
-        _killed_while_checking(loop._stop)
+        killed_while_checking(loop._stop)
     pid = loop.pid
     assert pid is not None
     os.kill(pid, signal.SIGKILL)
@@ -157,10 +141,15 @@ def test_a_slow_assembly_that_works_is_waited_for_past_the_stall_bound() -> None
 
 
 def test_a_reader_lagging_behind_a_restart_leaves_the_fresh_process_alone(
-    loop: LoopProcess,
+    loop: LoopProcess, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # The dead process's event reader is held up (in a listener) until the restart has
     # launched the fresh process; when it gets going again, the fresh start goes on.
+    # (The restart gives the held reader SECURED_WAIT_S to secure the devices before it
+    # launches anyway: 1 s here, not 10, since this reader is held until the launch.)
+    import app.console.loop.process as loop_process
+
+    monkeypatch.setattr(loop_process, "SECURED_WAIT_S", 1.0)
     armed, held, release = threading.Event(), threading.Event(), threading.Event()
 
     def listener(msg: tuple[Any, ...]) -> None:

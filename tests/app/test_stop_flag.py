@@ -4,36 +4,18 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-import signal
 import threading
-import time
-import warnings
 from pathlib import Path
 from typing import Any
 
 import pytest
+from kills import killed_while_checking
 
 from app.recording.recorder import Recorder
 from app.recording.writer import SessionConfig
 from app.stop_flag import StopFlag
 
 KILLS = 30
-
-
-def _killed_while_checking(stop: Any) -> None:
-    """Fork a process that checks ``stop`` without pause, as a child does, and SIGKILL it."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # forking a threaded process
-        pid = os.fork()
-    if pid == 0:
-        try:
-            while not stop.is_set():
-                pass
-        finally:
-            os._exit(0)
-    time.sleep(0.02)
-    os.kill(pid, signal.SIGKILL)
-    os.waitpid(pid, 0)
 
 
 def _set_returns(stop: Any, timeout_s: float = 10.0) -> bool:
@@ -47,7 +29,7 @@ def _set_returns(stop: Any, timeout_s: float = 10.0) -> bool:
 def test_a_child_killed_while_it_checks_the_flag_leaves_it_free() -> None:
     stop = StopFlag(multiprocessing.get_context("spawn"))
     for _ in range(KILLS):
-        _killed_while_checking(stop)
+        killed_while_checking(stop)
     assert not stop.is_set()
     assert _set_returns(stop), "set() waited on something a killed child held"
     assert stop.is_set()
@@ -64,7 +46,7 @@ def test_a_recording_writer_killed_while_it_checks_its_stop_cannot_wedge_the_sto
     rec = Recorder(SessionConfig(path=str(tmp_path / "never.mcap")), process=True)
     try:
         for _ in range(KILLS):
-            _killed_while_checking(rec._stop)
+            killed_while_checking(rec._stop)
         assert _set_returns(rec._stop), "the recording's stop waited on a killed writer"
     finally:
         rec.ring.close()
