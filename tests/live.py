@@ -14,6 +14,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import uvicorn
@@ -92,3 +93,16 @@ class ServerThread:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float = 900.0) -> Any:
+    """Poll ``pred`` every 50 ms until it returns something truthy, and return that;
+    AssertionError after ``timeout_s`` (generous by default: on a loaded machine with a
+    stale numba cache a loop process's ordinary engine alone compiles for minutes)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError("condition not met in time")

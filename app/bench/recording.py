@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.console.loop.engine import histogram_quantile_us
 from app.console.settings import Settings as ConsoleSettings
 
 #: The difference of lateness p99 (on - off) that counts as noise, µs.
@@ -49,11 +50,7 @@ def _histogram(reply: dict[str, Any]) -> IntArray:
 
 def pooled_p99_us(hist: IntArray, bin_us: float) -> float:
     """The 0.99-quantile of a lateness histogram, µs, as the loop reports it (upper bin edge)."""
-    cum = np.cumsum(hist)
-    total = int(cum[-1]) if cum.size else 0
-    if total == 0:
-        return 0.0
-    return float((int(np.searchsorted(cum, 0.99 * total)) + 1) * bin_us)
+    return histogram_quantile_us(hist, 0.99, bin_us)
 
 
 def compare(off: IntArray, on: IntArray, bin_us: float) -> dict[str, Any]:

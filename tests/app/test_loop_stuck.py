@@ -7,13 +7,13 @@ from __future__ import annotations
 import os
 import signal
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from kills import killed_while_checking
+from live import wait_until as _wait
 from stuck_engine import SPEC as STUCK
 
 from app.console.loop import LoopProcess, LoopUnavailableError
@@ -29,18 +29,6 @@ def _options(**extra: Any) -> dict[str, Any]:
     opts = Settings(viser=False).loop_options()
     opts.update(extra)
     return opts
-
-
-def _wait(pred: Callable[[], Any], timeout_s: float = 900.0) -> Any:
-    # Generous: on a loaded machine with a stale numba cache the ordinary engine alone
-    # compiles for minutes.
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
 
 
 @pytest.fixture()

@@ -11,7 +11,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ import httpx
 import pytest
 from gated_engine import gated_options
 from live import ServerThread, free_port
+from live import wait_until as _wait
 
 from app.console.loop import LoopProcess, LoopUnavailableError
 from app.console.loop.startup import HEARTBEAT_S
@@ -81,18 +81,6 @@ def _options(**extra: Any) -> dict[str, Any]:
     opts = Settings(viser=False, scene="corridor").loop_options()
     opts.update(extra)
     return opts
-
-
-def _wait(pred: Callable[[], Any], timeout_s: float = 900.0) -> Any:
-    # Generous: on a loaded machine with a stale numba cache the ordinary engine alone
-    # compiles for minutes before a test's own gate.
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
 
 
 def test_the_loop_says_what_it_compiles_and_takes_only_an_estop_meanwhile(

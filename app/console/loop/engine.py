@@ -246,6 +246,22 @@ def _quantile(ascending: FloatArray, q: float) -> float:
     return b - (b - a) * (1.0 - t) if t >= 0.5 else a + (b - a) * t
 
 
+def histogram_quantile_us(
+    hist: NDArray[np.int64],
+    q: float,
+    bin_us: float,
+    cumulative: NDArray[np.int64] | None = None,
+) -> float:
+    """The q-quantile (0..1) of a lateness histogram of ``bin_us`` bins, µs (upper bin
+    edge; 0 for an empty one). ``cumulative``: its running sum, when the caller has it."""
+    cum = np.cumsum(hist) if cumulative is None else cumulative
+    total = int(cum[-1]) if cum.size else 0
+    if total == 0:
+        return 0.0
+    k = int(np.searchsorted(cum, q * total))
+    return float((k + 1) * bin_us)
+
+
 @dataclass
 class _LoopStats:
     """Timing of the loop, wall clock.
@@ -314,12 +330,7 @@ class _LoopStats:
 
         ``cumulative``: the histogram's running sum, when the caller has it already.
         """
-        cum = np.cumsum(self.late_hist) if cumulative is None else cumulative
-        total = int(cum[-1])
-        if total == 0:
-            return 0.0
-        k = int(np.searchsorted(cum, q * total))
-        return float((k + 1) * self.LATE_BIN_US)
+        return histogram_quantile_us(self.late_hist, q, self.LATE_BIN_US, cumulative)
 
     def summary(self) -> dict[str, float | int]:
         # This runs in the loop's housekeeping slot (one snapshot per ~17 ticks): one
