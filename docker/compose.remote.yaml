@@ -54,6 +54,15 @@ services:
     ulimits:
       rtprio: 20
       nice: 30
+    # The loop also asks the kernel to keep idle CPUs awake (Settings.loop_cpu_latency_us,
+    # through /dev/cpu_dma_latency). The device is root's alone unless a host udev rule
+    # opens it to a group, e.g. KERNEL=="cpu_dma_latency", GROUP="realtime", MODE="0660";
+    # then pass it in and add that group's id (without it the loop says the request was
+    # refused and runs as before):
+    # devices:
+    #   - /dev/cpu_dma_latency
+    # group_add:
+    #   - "GID_OF_REALTIME_ON_THE_HOST"
     volumes:
       - ./operator.toml:/etc/fuzzyforce/operator.toml:ro
     # devices:

@@ -21,6 +21,7 @@ def bench_loop(
     spin_us: float | None = None,
     wait: str | None = None,
     engine: str | None = None,
+    cpu_latency_us: int | str | None = None,
 ) -> dict[str, Any]:
     """The ``loop`` section: the console's own 1 kHz loop, in its own process, for ``duration_s``.
 
@@ -30,13 +31,16 @@ def bench_loop(
     browser-like client and an API hammer run. ``spin_us`` and ``wait``: the loop's
     ``loop_spin_us`` and ``loop_wait`` instead of the defaults. ``engine``: another
     engine class for the loop process (``"module:Class"``; :data:`FLOOR_ENGINE` ticks a
-    fixed workload instead of the control tick).
+    fixed workload instead of the control tick). ``cpu_latency_us``: the loop's
+    ``loop_cpu_latency_us`` instead of the default (``"off"``: no request).
     """
     overrides: dict[str, Any] = {}
     if spin_us is not None:
         overrides["loop_spin_us"] = spin_us
     if wait is not None:
         overrides["loop_wait"] = wait
+    if cpu_latency_us is not None:
+        overrides["loop_cpu_latency_us"] = cpu_latency_us
     settings = ConsoleSettings(viser=False, **overrides)
     options = settings.loop_options()
     if engine is not None:
@@ -79,7 +83,8 @@ def bench_loop(
         "steady": _steady(steady, start),
         "status": snap["status"],
         "spin_us": settings.loop_spin_us,
-        "wait": wait_mode(settings.loop_options()),
+        "wait": wait_mode(options),
+        "cpu_latency_us": last.get("cpu_latency_us"),
         "nap_us": settings.loop_nap_us,
         "process": "the console's loop process (spawn), simulated devices, demo hand, no server"
         if engine is None
@@ -141,7 +146,9 @@ def section_loop(opts: Any) -> dict[str, Any]:
     then, in the same run for comparison, the sleeping wait with its 200 us spun tail
     (``sleep_spin``: the default before the nap), plain sleep (``sleep_only``) and the
     machine's floor (``floor``: the same loop process, default wait, ticking a fixed
-    workload instead of the control tick; see :mod:`app.bench.floor`)."""
+    workload instead of the control tick; see :mod:`app.bench.floor`), and the default
+    loop without its CPU latency request (``no_cpu_latency``: idle CPUs may halt or
+    sleep deeply between ticks; see :mod:`app.console.loop.cpu_latency`)."""
     from app.bench.floor import FLOOR_VERSION
 
     duration = 1.0 if bool(getattr(opts, "quick", False)) else 10.0
@@ -150,6 +157,7 @@ def section_loop(opts: Any) -> dict[str, Any]:
     out["sleep_only"] = bench_loop(duration_s=duration, spin_us=0.0, wait="sleep")
     out["floor"] = bench_loop(duration_s=duration, engine=FLOOR_ENGINE)
     out["floor"]["floor_version"] = FLOOR_VERSION
+    out["no_cpu_latency"] = bench_loop(duration_s=duration, cpu_latency_us="off")
     return out
 
 

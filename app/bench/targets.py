@@ -139,13 +139,25 @@ TARGETS: tuple[Target, ...] = (
 #: Figures reported beside the targets, with no target of their own: the reference
 #: workload (the machine's speed) and the machine's floor for a 1 kHz loop (the loop
 #: process ticking a fixed workload the size of a control tick, app/bench/floor.py):
-#: the part of the loop rows' tail that no change to the control tick can remove.
+#: the part of the loop rows' tail that no change to the control tick can remove; and
+#: the default loop without its CPU latency request (app/console/loop/cpu_latency.py),
+#: which shows what the request is worth on the machine.
 REFERENCES: tuple[tuple[str, str, str], ...] = (
     ("reference workload (the machine's speed)", "machine.reference_ms", "ms"),
     ("floor: fixed-work tick p50, steady window", "loop.floor.steady.tick_work_us_p50", "us"),
     ("floor: fixed-work tick p99, steady window", "loop.floor.steady.tick_work_us_p99", "us"),
     ("floor: lateness p99, steady window", "loop.floor.steady.lateness_us_p99", "us"),
     ("floor: ticks > 1 ms late, steady window", "loop.floor.steady.late_1ms_pct", "%"),
+    (
+        "no CPU latency request: tick p99, steady window",
+        "loop.no_cpu_latency.steady.tick_work_us_p99",
+        "us",
+    ),
+    (
+        "no CPU latency request: lateness p99, steady window",
+        "loop.no_cpu_latency.steady.lateness_us_p99",
+        "us",
+    ),
 )
 
 
@@ -185,7 +197,7 @@ def target_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
     for what, path, unit in REFERENCES:
         raw = _lookup(results, path)
         if path != "machine.reference_ms" and raw is None:
-            continue  # the floor comes with the loop section only
+            continue  # these come with the loop section only
         rows.append(
             {
                 "kind": "reference",

@@ -88,6 +88,11 @@ class _ConfigFileSource(PydanticBaseSettingsSource):
         return dict(self._values)
 
 
+#: The largest CPU wake-up latency the loop may ask for, microseconds (a second: no
+#: practical bound at all).
+CPU_LATENCY_MAX_US = 1_000_000
+
+
 class Settings(BaseSettings):
     """Everything ``fuzzyforce serve`` needs to start.
 
@@ -126,6 +131,13 @@ class Settings(BaseSettings):
             (root or CAP_SYS_NICE); without them the loop keeps ``loop_nice`` and says
             so in the state. At real-time priority the loop sleeps at least 80 us of
             every period, clear of Linux's real-time limit (95 % of each second).
+        loop_cpu_latency_us: while the loop runs it asks Linux (the CPU latency QoS
+            device, ``/dev/cpu_dma_latency``) to wake idle CPUs within this many
+            microseconds: 0 (the default) keeps them polling instead of halting or
+            entering deep sleep states between ticks, which makes the ticks after a
+            sleep start on time and run on warm caches; ``"off"`` makes no request. Needs
+            root or a udev rule; without it the loop says so in its state. The request
+            ends with the loop process (see :mod:`app.console.loop.cpu_latency`).
         viser: start the viser 3D view (tests may turn it off).
         auth: ``auto`` (a token is required unless ``host`` is loopback), ``on`` (always
             required) or ``off`` (never; refused unless ``host`` is loopback). See
@@ -165,6 +177,7 @@ class Settings(BaseSettings):
     loop_wait: Literal["auto", "nap", "sleep"] = "auto"
     loop_nap_us: float = Field(default=100.0, ge=0.0, le=1000.0)
     loop_spin_us: float = Field(default=200.0, ge=0.0, le=1000.0)
+    loop_cpu_latency_us: int | Literal["off"] = 0
     viser: bool = True
     auth: Literal["auto", "on", "off"] = "auto"
     token: SecretStr | None = None
@@ -190,6 +203,24 @@ class Settings(BaseSettings):
         except SpecError as exc:
             raise ValueError(f"must be 'sim' or an NXT spec ({exc})") from None
         return value
+
+    @field_validator("loop_cpu_latency_us", mode="before")
+    @classmethod
+    def _check_cpu_latency(cls, value: Any) -> Any:
+        # One clear message rather than one per member of the union.
+        if value == "off":
+            return value
+        number = value
+        if isinstance(value, str):
+            try:
+                number = int(value.strip())
+            except ValueError:
+                raise ValueError(f"must be 'off' or whole microseconds, got {value!r}") from None
+        if isinstance(number, bool) or not isinstance(number, int):
+            raise ValueError(f"must be 'off' or whole microseconds, got {value!r}")
+        if not 0 <= number <= CPU_LATENCY_MAX_US:
+            raise ValueError(f"must be 0-{CPU_LATENCY_MAX_US} us, got {number}")
+        return number
 
     @field_validator("rules", "falcon_firmware")
     @classmethod
@@ -251,4 +282,5 @@ class Settings(BaseSettings):
             "loop_wait": self.loop_wait,
             "loop_nap_us": self.loop_nap_us,
             "loop_spin_us": self.loop_spin_us,
+            "loop_cpu_latency_us": self.loop_cpu_latency_us,
         }

@@ -98,6 +98,9 @@ def test_the_loops_floor_is_reported_beside_the_targets_and_judges_nothing() -> 
     }
     res = _results()
     res["loop"]["floor"] = {"steady": floor}
+    res["loop"]["no_cpu_latency"] = {
+        "steady": {"tick_work_us_p99": 900.0, "lateness_us_p99": 800.0}
+    }
     rows = target_rows(res)
     refs = [r for r in rows if r["kind"] == "reference"]
     assert [r["from"] for r in refs] == [
@@ -106,10 +109,13 @@ def test_the_loops_floor_is_reported_beside_the_targets_and_judges_nothing() -> 
         "loop.floor.steady.tick_work_us_p99",
         "loop.floor.steady.lateness_us_p99",
         "loop.floor.steady.late_1ms_pct",
+        "loop.no_cpu_latency.steady.tick_work_us_p99",
+        "loop.no_cpu_latency.steady.lateness_us_p99",
     ]
-    assert [r["value"] for r in refs[1:]] == [80.0, 400.0, 300.0, 0.1]
+    assert [r["value"] for r in refs[1:]] == [80.0, 400.0, 300.0, 0.1, 900.0, 800.0]
     assert all(r["pass"] is None for r in refs)
     # Figures far outside every loop target in the floor fail no row: it has no target.
     table = summary(rows)
     assert table["all_pass"] is True and table["failed"] == 0
     assert "floor: fixed-work tick p99" in format_rows(rows)
+    assert "no CPU latency request: lateness p99" in format_rows(rows)

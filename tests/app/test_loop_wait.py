@@ -4,6 +4,7 @@ housekeeping slot the fuzzy explanation gets of its own."""
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -141,19 +142,36 @@ print(os.getpriority(os.PRIO_PROCESS, tid[0]), os.getpriority(os.PRIO_PROCESS, 0
     assert out == ["-7", "-7"]
 
 
-@pytest.mark.parametrize("wait", ["nap", "sleep"])
-def test_a_loop_process_runs_with_either_wait(wait: str) -> None:
-    """The loop process ticks with the wait it was given, and says which in its state."""
+@pytest.mark.parametrize(("wait", "latency"), [("nap", 7), ("sleep", "off")])
+def test_a_loop_process_runs_with_either_wait(wait: str, latency: int | str) -> None:
+    """The loop process ticks with the wait it was given, and says which in its state;
+    it holds the CPU latency request it was given while it runs, and only then."""
+    from app.console.loop.cpu_latency import DEVICE, current_limit_us
     from app.console.loop.process import LoopProcess
 
-    lp = LoopProcess(Settings(viser=False, loop_wait=wait).loop_options())
+    before = current_limit_us()
+    settable = os.access(DEVICE, os.W_OK)
+    lp = LoopProcess(
+        Settings(viser=False, loop_wait=wait, loop_cpu_latency_us=latency).loop_options()
+    )
     lp.start()
     try:
         first = lp.snapshot()["loop"]["ticks"]
         time.sleep(0.5)
         snap = lp.snapshot()
+        during = current_limit_us()
     finally:
         lp.stop()
     assert snap["status"] == "running"
     assert snap["loop"]["wait"] == wait
     assert snap["loop"]["ticks"] - first > 100
+    refusals = [n for n in snap["notes"] if "CPU latency request refused" in n]
+    if latency == "off":
+        assert snap["loop"]["cpu_latency_us"] is None and not refusals
+    elif settable:
+        assert snap["loop"]["cpu_latency_us"] == 7 and not refusals
+        if before is not None and before > 7:  # else another process asks for less
+            assert during is not None and during <= 7
+            assert current_limit_us() == before  # withdrawn with the loop
+    else:
+        assert snap["loop"]["cpu_latency_us"] is None and len(refusals) == 1

@@ -480,6 +480,9 @@ class Engine:
         #: How the loop process waits between ticks (``nap`` or ``sleep``; '' when the
         #: engine runs outside one).
         self.loop_wait = ""
+        #: The CPU wake-up latency the loop process holds (microseconds; None: no
+        #: request held, see :mod:`app.console.loop.cpu_latency`).
+        self.cpu_latency_us: int | None = None
         self.stats = _LoopStats.create(max(2, int(self.hz)))
         self._explained: tuple[float, int, dict[str, Any] | None] = (-math.inf, 0, None)
         self._init_safety(options)
@@ -983,7 +986,7 @@ def _snapshot(e: Engine) -> dict[str, Any]:
         "method": e.method,
         "rules_version": e.rules_version,
         "params": e.params(),
-        "loop": {**e.stats.summary(), "wait": e.loop_wait},
+        "loop": {**e.stats.summary(), "wait": e.loop_wait, "cpu_latency_us": e.cpu_latency_us},
         "components": comps,
         "device_force": e.force_n.tolist(),
         "device_position": e.device_position.tolist(),

@@ -51,6 +51,7 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Any
 
+from app.console.loop.cpu_latency import CpuLatencyRequest
 from app.console.loop.devices import secure_after_loop_death
 from app.console.loop.engine import (
     CHAOS_COMMANDS,
@@ -279,6 +280,13 @@ def _run(
     note = _raise_priority(int(options.get("loop_nice", -10)), int(options.get("loop_realtime", 0)))
     if note:
         engine.notes.append(note)
+    latency = CpuLatencyRequest()
+    asked = options.get("loop_cpu_latency_us", "off")
+    if asked != "off":
+        note = latency.hold(int(asked))
+        if note:
+            engine.notes.append(note)
+        engine.cpu_latency_us = latency.latency_us
     engine.loop_wait = wait_mode(options)
     ready = {
         "snapshot": engine.snapshot(),
@@ -340,6 +348,7 @@ def _run(
         pass  # the parent went away: the caller zeroes the force and brakes
     finally:
         collector.close()
+        latency.release()
 
 
 def wait_mode(options: Mapping[str, Any]) -> str:
