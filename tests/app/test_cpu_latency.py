@@ -15,6 +15,7 @@ from pydantic import ValidationError
 
 from app.console.loop.cpu_latency import DEVICE, CpuLatencyRequest, current_limit_us
 from app.console.settings import Settings
+from tests.live import wait_until
 
 
 def test_a_request_writes_the_binary_value_and_release_closes_it(tmp_path: Path) -> None:
@@ -86,15 +87,6 @@ def _hold_and_wait(ready: object) -> None:
     time.sleep(60)
 
 
-def _wait_for(pred: object, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():  # type: ignore[operator]
-            return True
-        time.sleep(0.01)
-    return False
-
-
 def test_the_kernel_withdraws_a_killed_holders_request() -> None:
     before = current_limit_us()
     if not os.access(DEVICE, os.W_OK) or before is None:
@@ -110,7 +102,7 @@ def test_the_kernel_withdraws_a_killed_holders_request() -> None:
         assert current_limit_us() == 5
         os.kill(child.pid, signal.SIGKILL)  # type: ignore[arg-type]
         child.join(10.0)
-        assert _wait_for(lambda: current_limit_us() == before)
+        wait_until(lambda: current_limit_us() == before, timeout_s=10.0)
     finally:
         if child.is_alive():
             child.kill()
