@@ -11,11 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
+from live import wait_until
 from pydantic import ValidationError
 
 from app.console.loop.cpu_latency import DEVICE, CpuLatencyRequest, current_limit_us
 from app.console.settings import Settings
-from tests.live import wait_until
 
 
 def test_a_request_writes_the_binary_value_and_release_closes_it(tmp_path: Path) -> None:
