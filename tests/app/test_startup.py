@@ -152,6 +152,16 @@ def test_the_start_waits_as_long_as_the_loop_process_reports(tmp_path: Path, hol
         loop.stop()
 
 
+def _noted(done: list[str], name: str, call: Any) -> Any:
+    """``call`` (no arguments), noting ``name`` in ``done`` first."""
+
+    def noted() -> Any:
+        done.append(name)
+        return call()
+
+    return noted
+
+
 def test_a_frozen_start_is_given_up_and_killed(tmp_path: Path) -> None:
     # A frozen loop process (stopped here; stuck in C, say) reports nothing: given up
     # after the silence limit, saying where it was, and killed.
@@ -161,11 +171,30 @@ def test_a_frozen_start_is_given_up_and_killed(tmp_path: Path) -> None:
         _wait(lambda: loop._reported)
         assert loop._proc is not None and loop._proc.pid is not None
         proc = loop._proc
+        # What the stop does to the process, in order. (A stopped process takes no
+        # SIGTERM and sees no flag until continued: it is killed first, not waited for.)
+        done: list[str] = []
+        real_stop_child, real_join = loop._stop_child, proc.join
+
+        def stop_child(timeout_s: float) -> None:
+            done.append("stop")
+            real_stop_child(timeout_s)
+
+        def join(timeout: float | None = None) -> None:
+            real_join(timeout)
+            done.append("join, " + ("still alive" if proc.is_alive() else "ended"))
+
+        loop._stop_child = stop_child  # type: ignore[method-assign]
+        proc.join = join  # type: ignore[method-assign]
+        for name in ("terminate", "kill"):
+            setattr(proc, name, _noted(done, name, getattr(proc, name)))
         os.kill(proc.pid, signal.SIGSTOP)
         with pytest.raises(LoopUnavailableError, match=r"no progress for 2 s \(last: "):
             loop.wait_started(timeout_s=2.0)
         assert not loop.starting and loop._proc is None  # stopped, not left starting
         assert not proc.is_alive()
+        stopping = done[done.index("stop") :]
+        assert stopping[:2] == ["stop", "kill"], done
     finally:
         loop.stop()
 

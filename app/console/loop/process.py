@@ -637,6 +637,18 @@ class LoopProcess:
         self._stopping = True
         if self._stop is not None:
             self._stop.set()
+        # A stopped child (SIGSTOP, a tracer's stop: state T or t in /proc) sees neither
+        # the flag nor a SIGTERM until it is continued, so waiting on it only delays the
+        # kill that ends it anyway: killed at once. (No /proc: the waits below, then the kill.)
+        state = b""
+        if proc.pid is not None and proc.is_alive():
+            with contextlib.suppress(OSError):
+                with open(f"/proc/{proc.pid}/stat", "rb") as fh:
+                    stat = fh.read()
+                state = stat[stat.rfind(b")") + 1 :].split()[0]  # the name may hold ")"
+        if state in (b"T", b"t"):
+            proc.kill()
+            proc.join(1.0)
         if not self._ready and proc.is_alive():
             # Still compiling: nothing is open to zero or brake, so no need to wait for
             # a first tick (were the devices just opened, SIGTERM unwinds through safe_stop).
