@@ -10,7 +10,8 @@ are not the project's:
   ``scripts/foxglove_schemas``), and every number in it is finite;
 * every message of a JSON channel is validated against the JSON schema the file
   itself carries for it (what Foxglove reads to list its fields), or against
-  Foxglove's own when its schema bears a Foxglove name;
+  Foxglove's own when its schema bears a Foxglove name (both validations by
+  ``jsonschema-rs``, a violation worded by ``jsonschema``: see :class:`Validator`);
 * the frames: ``/tf`` must be one tree rooted at ``base``, and every frame that a
   scene entity, the URDF or ``/joint_states`` refers to must be in it;
 * the numeric channels: every field name is a plain identifier (a Foxglove message
@@ -116,6 +117,43 @@ def leaves(value: Any, path: str = "") -> Iterator[tuple[str, Any]]:
         yield path, value
 
 
+class Validator:
+    """One JSON schema (Draft 2020-12), for every message of the channels that use it.
+
+    Every message is validated by ``jsonschema-rs`` (compiled, some fifty times faster
+    than ``jsonschema`` on these messages); one it rejects, and the first message
+    whatever it says, are validated again by ``jsonschema``, whose words every
+    violation is reported in. A rejection that ``jsonschema`` does not share (a value
+    JSON cannot hold, such as NaN, is null to ``jsonschema-rs``) is reported in
+    ``jsonschema-rs``'s own words: a message passes only if both accept it.
+    """
+
+    def __init__(self, schema: Any) -> None:
+        import jsonschema
+        import jsonschema_rs
+
+        self._fast = jsonschema_rs.Draft202012Validator(schema)
+        self._full = jsonschema.Draft202012Validator(schema)
+        self._first = True
+
+    def errors(self, value: Any) -> list[tuple[str, str]]:
+        """(path, words) of each violation of the schema by ``value`` (none: it is valid)."""
+        fast_ok = self._fast.is_valid(value)
+        if fast_ok and not self._first:
+            return []
+        self._first = False
+        found = [
+            ("/".join(str(p) for p in err.absolute_path), str(err.message))
+            for err in self._full.iter_errors(value)
+        ]
+        if not found and not fast_ok:
+            found = [
+                ("/".join(str(p) for p in err.instance_path), f"{err.message} (jsonschema-rs)")
+                for err in self._fast.iter_errors(value)
+            ]
+        return found
+
+
 @dataclass
 class Checked:
     """What :func:`check` found in one file.
@@ -150,7 +188,7 @@ def check(path: Path, foxglove_schemas: dict[str, Any], keep_json: tuple[str, ..
     from mcap_protobuf.decoder import DecoderFactory
 
     out = Checked()
-    validators: dict[int, Any] = {}
+    validators: dict[int, Validator] = {}
     decoders: dict[int, Any] = {}
     factory = DecoderFactory()
     tf_parents: dict[str, set[str]] = {}
@@ -169,9 +207,7 @@ def check(path: Path, foxglove_schemas: dict[str, Any], keep_json: tuple[str, ..
                         decoders[schema.id] = None
                     else:
                         decoders[schema.id] = factory.decoder_for("protobuf", schema)
-                        validators[schema.id] = jsonschema.Draft202012Validator(
-                            foxglove_schemas[schema.name]
-                        )
+                        validators[schema.id] = Validator(foxglove_schemas[schema.name])
                 if decoders[schema.id] is None:
                     continue
                 value = foxglove_json(decoders[schema.id](message.data))
@@ -182,14 +218,13 @@ def check(path: Path, foxglove_schemas: dict[str, Any], keep_json: tuple[str, ..
                     own = foxglove_schemas.get(schema.name)
                     embedded = own if own is not None else json.loads(schema.data)
                     jsonschema.Draft202012Validator.check_schema(embedded)
-                    validators[schema.id] = jsonschema.Draft202012Validator(embedded)
+                    validators[schema.id] = Validator(embedded)
                 value = json.loads(message.data)
             else:
                 out.errors.append(f"{topic}: message encoding {channel.message_encoding!r}")
                 continue
-            for err in validators[schema.id].iter_errors(value):
-                at = "/".join(str(p) for p in err.absolute_path)
-                out.errors.append(f"{where}: {at}: {err.message}"[:300])
+            for at, words in validators[schema.id].errors(value):
+                out.errors.append(f"{where}: {at}: {words}"[:300])
             if channel.message_encoding == "protobuf":
                 for p, v in leaves(value):
                     if isinstance(v, float) and not math.isfinite(v):

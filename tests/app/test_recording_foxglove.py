@@ -147,6 +147,8 @@ def test_the_checks_find_planted_faults(tmp_path: Path, schemas: dict[str, Any])
         ch = foxglove.Channel("/haptic", schema=schema, message_encoding="json", context=ctx)
         ch.log(json.dumps({"t_s": "soon"}).encode())
         ch.log(json.dumps({"t_s": 1.0, "force-sent": {"x": "1"}}).encode())
+        ch.log(json.dumps({"t_s": None}).encode())  # wrong past a channel's first message
+        ch.log(json.dumps({"t_s": math.nan}).encode())  # not JSON, though Python reads it
         # JSON under a Foxglove name: Foxglove's schema applies, not the one carried.
         log_schema = foxglove.Schema(name="foxglove.Log", encoding="jsonschema", data=b"{}")
         log = foxglove.Channel("/log", schema=log_schema, message_encoding="json", context=ctx)
@@ -157,6 +159,9 @@ def test_the_checks_find_planted_faults(tmp_path: Path, schemas: dict[str, Any])
     assert "/log #1: : 'timestamp' is a required property" in text
     assert "/log #1: level: 'loud' is not valid under any of the given schemas" in text
     assert "/haptic #1: t_s: 'soon' is not of type 'number'" in text
+    assert "/haptic #3: t_s: None is not of type 'number'" in text
+    assert '/haptic #4: t_s: null is not of type "number" (jsonschema-rs)' in text
+    assert not [e for e in found.errors if e.startswith("/haptic #2:")], found.errors
     tree = "\n".join(tree_errors(found))
     assert "c does not reach base (stops at b)" in tree
     assert "entity lost is in frame 'nowhere', not in /tf" in tree

@@ -182,13 +182,12 @@ def test_both_files_meet_foxglove_schemas(live: dict[str, Any]) -> None:
     from foxglove_check import check, foxglove_schemas_or_skip, tree_errors
 
     schemas = foxglove_schemas_or_skip()
-    for path in live["paths"]:
-        found = check(path, schemas)
+    checked = [check(path, schemas) for path in live["paths"]]
+    for path, found in zip(live["paths"], checked, strict=True):
         assert found.errors == [], (path.name, found.errors[:10])
         assert tree_errors(found) == [], path.name
     # The edits' redrawing replaced what was drawn before (a deletion of everything first).
-    found = check(live["paths"][0], schemas)
-    first, *redrawn = found.scene_updates
+    first, *redrawn = checked[0].scene_updates
     assert first["deletions"] == []
     assert [[d["type"] for d in u["deletions"]] for u in redrawn] == [[1], [1]]
     assert all({e["id"] for e in u["entities"]} >= {"obstacles", "field_shells"} for u in redrawn)
