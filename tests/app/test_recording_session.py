@@ -254,7 +254,9 @@ _FULL_DISK = textwrap.dedent(
             while not (loop.listener and loop.listener.lost) and time.monotonic() < deadline:
                 time.sleep(0.05)
             t1 = loop.snapshot()["t_s"]
-            time.sleep(1.0)
+            deadline = time.monotonic() + 30
+            while loop.snapshot()["t_s"] < t1 + 0.5 and time.monotonic() < deadline:
+                time.sleep(0.05)  # the loop's own time half a second on, or the deadline
             snap = loop.snapshot()
             print(json.dumps({"lost": loop.listener.lost, "t1": t1, "t2": snap["t_s"],
                               "status": snap["status"], "fault": snap.get("fault")}))
