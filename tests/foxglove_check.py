@@ -106,15 +106,23 @@ def foxglove_json(msg: Any) -> Any:
 
 
 def leaves(value: Any, path: str = "") -> Iterator[tuple[str, Any]]:
-    """(message path, value) of every leaf of a JSON value (lists indexed ``[i]``)."""
+    """(message path, value) of every leaf of a JSON value (lists indexed ``[i]``), in order."""
+    out: list[tuple[str, Any]] = []
+    _collect_leaves(value, path, out)
+    return iter(out)
+
+
+def _collect_leaves(value: Any, path: str, out: list[tuple[str, Any]]) -> None:
+    # One list filled in depth-first order (nested generators cost a frame per level
+    # for every leaf, and a recording has millions of leaves).
     if isinstance(value, dict):
         for k, v in value.items():
-            yield from leaves(v, f"{path}.{k}")
+            _collect_leaves(v, f"{path}.{k}", out)
     elif isinstance(value, list):
         for i, v in enumerate(value):
-            yield from leaves(v, f"{path}[{i}]")
+            _collect_leaves(v, f"{path}[{i}]", out)
     else:
-        yield path, value
+        out.append((path, value))
 
 
 class Validator:
@@ -297,12 +305,15 @@ def tree_errors(found: Checked, root: str = "base") -> list[str]:
 def plot_errors(messages: list[Any], topic: str, text_fields: tuple[str, ...] = ()) -> list[str]:
     """Leaves of a numeric channel that Foxglove's Plot panel could not address or draw."""
     errors: list[str] = []
+    unnamable: dict[str, list[str]] = {}  # path -> its names a message path cannot hold
     for k, msg in enumerate(messages):
         for p, v in leaves(msg):
             if p.lstrip(".") in text_fields:
                 continue
-            names = [n for n in re.split(r"[.\[\]]", p) if n and not n.isdigit()]
-            bad = [n for n in names if not IDENTIFIER.match(n)]
+            bad = unnamable.get(p)
+            if bad is None:
+                names = [n for n in re.split(r"[.\[\]]", p) if n and not n.isdigit()]
+                bad = unnamable[p] = [n for n in names if not IDENTIFIER.match(n)]
             if bad:
                 errors.append(f"{topic} #{k}: {p}: {bad} cannot be named in a message path")
             if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)):
