@@ -323,7 +323,10 @@ def _circle_search(e1: F, e2: F, a: F, b: F, rad: F, h: F) -> F:
         n = np.cos(t)[..., None] * e1 + np.sin(t)[..., None] * e2
         return _cylinder_support_gap(n, a, b, rad, h)
 
-    vals = f(grid[:, None] * np.ones((1, len(a))))
+    # The grid's directions (3600, N, 3), each angle's cosine and sine taken once.
+    vals = _cylinder_support_gap(
+        np.cos(grid)[:, None, None] * e1 + np.sin(grid)[:, None, None] * e2, a, b, rad, h
+    )
     t0 = grid[np.argmin(vals, axis=0)]
     lo, hi = t0 - 2 * np.pi / 3600, t0 + 2 * np.pi / 3600
     g = (5**0.5 - 1) / 2
