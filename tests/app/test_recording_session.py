@@ -36,7 +36,7 @@ from app.recording.summary import summarise
 from app.recording.writer import RecordingError
 
 ROOT = Path(__file__).resolve().parents[2]
-MAX_BYTES = 1_000_000
+MAX_BYTES = 600_000
 EASED = {"overrun_ticks": 1_000_000, "haptic_timeout_s": 30.0, "arm_timeout_periods": 1e4}
 
 pytestmark = pytest.mark.slow
