@@ -22,13 +22,21 @@ import uvicorn
 from app.console.server import create_app
 from app.console.settings import Settings
 
+#: Ports this test process has handed out: never the same one twice (a test asks for
+#: the console's and viser's ports one after the other, and the OS may offer a port
+#: again once its socket is closed).
+_GIVEN: set[int] = set()
+
 
 def free_port() -> int:
-    """A TCP port that was free on 127.0.0.1 a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+    """A TCP port that was free on 127.0.0.1 a moment ago, and not handed out before."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port: int = s.getsockname()[1]
+        if port not in _GIVEN:
+            _GIVEN.add(port)
+            return port
 
 
 class ServerThread:
@@ -51,6 +59,7 @@ class ServerThread:
         self.url = f"http://127.0.0.1:{self.port}"
         self.start_timeout_s = start_timeout_s
         self.server: uvicorn.Server | None = None
+        self.failure: BaseException | None = None
         self.thread: threading.Thread | None = None
 
     def start(self) -> ServerThread:
@@ -62,16 +71,28 @@ class ServerThread:
             log_level="warning",
         )
         self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.failure: BaseException | None = None
+        self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
         deadline = time.monotonic() + self.start_timeout_s
         while not self.server.started:
             if not self.thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError("server did not start")
+                # uvicorn exits its thread (SystemExit) when a bind or the lifespan's
+                # start-up fails, and logs why: say so here too, so a CI log shows it.
+                why = "timed out" if self.thread.is_alive() else f"server exited: {self.failure!r}"
+                raise RuntimeError(f"server did not start on port {self.port} ({why})")
             time.sleep(0.05)
         if self.wait_loop:
             self.wait_running()
         return self
+
+    def _serve(self) -> None:
+        assert self.server is not None
+        try:
+            self.server.run()
+        except BaseException as exc:  # SystemExit included: uvicorn's way out
+            self.failure = exc
+            raise
 
     def wait_running(self) -> None:
         """Wait until the loop runs (as long as it reports progress); raise if it failed."""
