@@ -33,6 +33,10 @@ TARGET_DIFF_US = 20.0
 #: Length of each block of one condition, seconds.
 BLOCK_S = 0.2
 
+#: Length of the whole comparison, seconds: 300 pairs of blocks. (30 s, 75 pairs, left
+#: an interval about 50 us wide on a 2-core VM: too wide to show a 20-us bound.)
+DURATION_S = 120.0
+
 #: Bootstrap resamples of the pairs of blocks, and the generator's seed.
 RESAMPLES = 2000
 SEED = 0
@@ -99,7 +103,7 @@ def compare(off: IntArray, on: IntArray, bin_us: float) -> dict[str, Any]:
     }
 
 
-def bench_recording(duration_s: float = 30.0, block_s: float = BLOCK_S) -> dict[str, Any]:
+def bench_recording(duration_s: float = DURATION_S, block_s: float = BLOCK_S) -> dict[str, Any]:
     """Alternate blocks (off, on) of ``block_s`` seconds for about ``duration_s`` seconds."""
     from app.recording.session import RecordedLoop
 
