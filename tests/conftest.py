@@ -7,6 +7,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import shutil
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -26,6 +27,20 @@ settings.load_profile("ci")
 # covers the nap (explicit options), and ``fuzzyforce bench`` times the default. A run
 # may still choose: an exported FUZZYFORCE_LOOP_WAIT is kept.
 os.environ.setdefault("FUZZYFORCE_LOOP_WAIT", "sleep")
+
+#: The run's numba cache, shared by this process and the servers and loop processes the
+#: tests start (they inherit the environment); kept between runs. An exported
+#: NUMBA_CACHE_DIR is kept. On a fresh clone it holds none of the loop's kernels, and
+#: the first-start test, which needs exactly that, runs first and compiles into it
+#: (tests/app/test_startup.py first_start_cache): the suite then compiles the loop's
+#: kernels once, not once there and again in a throwaway cache.
+NUMBA_CACHE = Path(__file__).resolve().parent.parent / ".numba-cache"
+os.environ.setdefault("NUMBA_CACHE_DIR", str(NUMBA_CACHE))
+
+#: The test that must see a first start on a cache without the loop's kernels.
+FIRST_START_TEST = (
+    "tests/app/test_startup.py::test_a_first_serve_prints_the_url_says_what_it_compiles_and_runs"
+)
 
 #: What a run can require: the browser tests (Debian's chromium and Playwright), the
 #: independent .fis reader (Debian's fuzzylite) and Foxglove's published JSON schemas
@@ -80,3 +95,10 @@ def pytest_configure(config: pytest.Config) -> None:
             "required by CI=true / FUZZYFORCE_REQUIRE but missing, so the tests that need "
             "them would skip silently:\n  " + "\n  ".join(absent)
         )
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Run the first-start test before every other (see :data:`NUMBA_CACHE`)."""
+    first = [item for item in items if item.nodeid == FIRST_START_TEST]
+    if first:
+        items[:] = first + [item for item in items if item.nodeid != FIRST_START_TEST]

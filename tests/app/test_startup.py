@@ -258,6 +258,21 @@ def test_the_api_while_the_loop_compiles(tmp_path: Path) -> None:
 # ------------------------------------------------------------------ a real first start
 
 
+#: The control step kernel's numba cache index: present once a loop's kernels are cached.
+STEP_KERNEL_INDEX = "kernel._step_py-*.nbi"
+
+
+def first_start_cache(tmp_path: Path) -> Path:
+    """A numba cache without the loop's kernels, for a first start: the run's own
+    (``NUMBA_CACHE_DIR``, tests/conftest.py) while none of them is in it yet, as on a
+    fresh clone, where the tests after this one then load what this start compiled;
+    else an empty one of its own."""
+    shared = os.environ.get("NUMBA_CACHE_DIR", "")
+    if shared and not any(Path(shared).rglob(STEP_KERNEL_INDEX)):
+        return Path(shared)
+    return tmp_path / "numba"
+
+
 @pytest.mark.server
 @pytest.mark.slow
 def test_a_first_serve_prints_the_url_says_what_it_compiles_and_runs(tmp_path: Path) -> None:
@@ -265,7 +280,8 @@ def test_a_first_serve_prints_the_url_says_what_it_compiles_and_runs(tmp_path: P
     the URL, then a ``starting: compiling ...`` line, and the loop runs; meanwhile
     ``/api/state`` answers, starting or running."""
     port = free_port()
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"), PYTHONUNBUFFERED="1")
+    cache = first_start_cache(tmp_path)
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "app.cli", "serve", "--no-viser", "--port", str(port)]
     proc = subprocess.Popen(  # our own interpreter and module
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
