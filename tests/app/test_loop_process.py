@@ -436,3 +436,37 @@ def test_engine_snapshot_explains_its_own_spreads() -> None:
             assert axis["spread_m"] == pytest.approx(want, abs=1e-9)
             assert np.array(axis["firing"]).shape == n_terms
             assert len(axis["aggregated"]) == len(ex["systems"][key]["universe_m"])
+
+
+def test_stop_waits_for_the_event_reader_before_closing_its_pipe(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A reader still busy with the loop's last events when the process exits is waited
+    for before its pipe is closed: a pipe closed under a recv() breaks the read half-way
+    (a TypeError from the closed handle, seen under load)."""
+    import threading
+
+    lp = LoopProcess(Settings(viser=False).loop_options())
+    lp.start(120.0)
+    held = threading.Event()
+
+    def slow_listener(msg: tuple[object, ...]) -> None:
+        if msg[0] == "stopped":  # the loop's last event: keep the reader busy a while
+            held.set()
+            time.sleep(0.3)
+
+    lp.on_event = slow_listener
+    conn = lp._evt_parent
+    reader = lp._reader
+    assert conn is not None and reader is not None
+    reader_alive_at_close: list[bool] = []
+    close = conn.close
+
+    def recording_close() -> None:
+        reader_alive_at_close.append(reader.is_alive())
+        close()
+
+    monkeypatch.setattr(conn, "close", recording_close)
+    lp.stop()
+    assert held.is_set()
+    assert reader_alive_at_close == [False]

@@ -669,12 +669,15 @@ class LoopProcess:
         if proc.is_alive():  # frozen (stopped, or stuck in C): only a kill ends it
             proc.kill()
             proc.join(1.0)
+        # The event reader first: the process is gone, so its pipe ends and the reader
+        # leaves. Closing the pipe under a reader still inside recv() breaks the read
+        # half-way (seen under load: a TypeError from the closed handle).
+        if self._reader is not None:
+            self._reader.join(1.0)
         for conn in (self._cmd_parent, self._evt_parent):
             if conn is not None:
                 with contextlib.suppress(OSError):
                     conn.close()
-        if self._reader is not None:
-            self._reader.join(1.0)
         self._proc = None
         with self._cond:
             self._ready = False
@@ -767,6 +770,12 @@ class LoopProcess:
                     break
                 msg = conn.recv()
             except (EOFError, OSError):
+                break
+            except TypeError:
+                # The pipe was closed while recv() read it (a reader that outlived the
+                # stop's wait for it): the process is gone, so is the rest of its events.
+                if not conn.closed:
+                    raise
                 break
             kind = msg[0]
             if self.on_event is not None:
