@@ -116,14 +116,24 @@ class ServerThread:
         self.stop()
 
 
-def wait_until(pred: Callable[[], Any], timeout_s: float = 900.0) -> Any:
-    """Poll ``pred`` every 50 ms until it returns something truthy, and return that;
-    AssertionError after ``timeout_s`` (generous by default: on a loaded machine with a
-    stale numba cache a loop process's ordinary engine alone compiles for minutes)."""
+def poll_until(pred: Callable[[], Any], timeout_s: float) -> Any:
+    """Poll ``pred`` every 50 ms until it returns something truthy or ``timeout_s``
+    passes; return its last value (falsy when the time ran out)."""
     deadline = time.monotonic() + timeout_s
+    value = None
     while time.monotonic() < deadline:
         value = pred()
         if value:
             return value
         time.sleep(0.05)
+    return value
+
+
+def wait_until(pred: Callable[[], Any], timeout_s: float = 900.0) -> Any:
+    """:func:`poll_until`, but AssertionError when the time runs out (generous by
+    default: on a loaded machine with a stale numba cache a loop process's ordinary
+    engine alone compiles for minutes)."""
+    value = poll_until(pred, timeout_s)
+    if value:
+        return value
     raise AssertionError("condition not met in time")

@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import chromium_path
-from live import ServerThread, free_port
+from live import ServerThread, free_port, poll_until
 
 from app.console.settings import Settings
 from core.fuzzy import RuleBase, SpreadModel
@@ -154,13 +154,7 @@ def spreads_match(snapshot: dict[str, Any], rules: dict[str, Any]) -> bool:
 
 
 def wait_for(pred: Any, timeout_s: float = 30.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(0.05)
-    return pred()
+    return poll_until(pred, timeout_s)
 
 
 def test_console_edits_reach_the_loop(base_url: str, chromium: Pages) -> None:

@@ -13,14 +13,14 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
 import yaml
-from live import ServerThread, free_port
+from live import ServerThread, free_port, poll_until
 from pydantic import SecretStr
 
 from app.console.settings import Settings
@@ -60,13 +60,8 @@ def console() -> Iterator[ServerThread]:
         yield srv
 
 
-def _wait(pred: object, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():  # type: ignore[operator]
-            return True
-        time.sleep(0.05)
-    return False
+def _wait(pred: Any, timeout_s: float = 10.0) -> bool:
+    return bool(poll_until(pred, timeout_s))
 
 
 def test_the_compose_probe_passes_on_a_console_bound_off_loopback(console: ServerThread) -> None:
