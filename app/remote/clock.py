@@ -43,7 +43,17 @@ class ClockSync:
     def __init__(self, window: int = 200) -> None:
         if window < 1:
             raise ValueError(f"window: must be >= 1, got {window!r}")
+        self._window = window
         self._samples: deque[SyncSample] = deque(maxlen=window)
+        # The window's least and greatest round trips, kept as the samples come (each
+        # read is then O(1) where a scan of the window was O(window): the operator reads
+        # them for every snapshot, the robot's gate for every target and servo tick).
+        # Each holds (index, sample) with the round trips monotonic; among equal round
+        # trips the oldest is kept in front, as ``min`` over the window would pick.
+        self._count = 0
+        self._lows: deque[tuple[int, SyncSample]] = deque()
+        self._highs: deque[tuple[int, SyncSample]] = deque()
+        self._jitter: tuple[int, float] = (-1, 0.0)
 
     @property
     def synced(self) -> bool:
@@ -71,10 +81,24 @@ class ClockSync:
         offset = ((received_remote - sent_local_s) + (reply_remote_s - now_local_s)) / 2.0
         sample = SyncSample(rtt, offset)
         self._samples.append(sample)
+        index = self._count
+        self._count += 1
+        lows, highs = self._lows, self._highs
+        while lows and lows[-1][1].rtt_s > rtt:
+            lows.pop()
+        lows.append((index, sample))
+        while highs and highs[-1][1].rtt_s < rtt:
+            highs.pop()
+        highs.append((index, sample))
+        oldest = self._count - self._window  # indices below this have left the window
+        while lows[0][0] < oldest:
+            lows.popleft()
+        while highs[0][0] < oldest:
+            highs.popleft()
         return sample
 
     def _best(self) -> SyncSample:
-        return min(self._samples, key=lambda s: s.rtt_s)
+        return self._lows[0][1]
 
     @property
     def offset_s(self) -> float:
@@ -89,7 +113,7 @@ class ClockSync:
     @property
     def rtt_max_s(self) -> float:
         """The largest of the recent round trips, seconds (``nan`` before the first echo)."""
-        return max(s.rtt_s for s in self._samples) if self._samples else math.nan
+        return self._highs[0][1].rtt_s if self._samples else math.nan
 
     @property
     def rtt_jitter_s(self) -> float:
@@ -97,8 +121,13 @@ class ClockSync:
         n = len(self._samples)
         if n < 2:
             return 0.0
+        at, value = self._jitter
+        if at == self._count:  # no sample since it was computed
+            return value
         mean = sum(s.rtt_s for s in self._samples) / n
-        return math.sqrt(sum((s.rtt_s - mean) ** 2 for s in self._samples) / (n - 1))
+        value = math.sqrt(sum((s.rtt_s - mean) ** 2 for s in self._samples) / (n - 1))
+        self._jitter = (self._count, value)
+        return value
 
     def age_s(self, remote_t_s: float, now_local_s: float) -> float:
         """How old a message stamped ``remote_t_s`` (other clock) is at ``now_local_s``.

@@ -99,17 +99,31 @@ class DriftSpring:
         self.config = config if config is not None else DriftConfig()
         self.force_n = np.zeros(3)
         self.error_device_m = np.zeros(3)
+        self._error_in: bytes | None = None
+        self._error_mag = 0.0
 
     def set_error(self, error_in_base_m: FloatArray) -> None:
         """The robot's tracking error (measured tip minus target tip), base frame, metres."""
         e = np.asarray(error_in_base_m, dtype=np.float64)
+        # The error changes only when a state arrives or a target leaves (tens of hertz);
+        # the tick sets it every millisecond, so the same error is not mapped again.
+        key = e.tobytes()  # bytes: -0.0 and 0.0 differ, as they may in the mapping's output
+        if key == self._error_in:
+            return
         if np.isfinite(e).all():
             self.error_device_m = self.mapping.vector_to_device(e) / self.mapping.scale
+            self._error_mag = float(np.linalg.norm(self.error_device_m))
+            self._error_in = key
 
     def step(self, dt_s: float) -> FloatArray:
         cfg = self.config
         e = self.error_device_m
-        mag = float(np.linalg.norm(e))
+        mag = self._error_mag
+        if mag <= cfg.deadband_m and not self.force_n.any():
+            # Inside the deadband with no force left to ramp down: the spring is idle
+            # (what the full path gives then, a fresh +0.0 vector, without its arithmetic).
+            self.force_n = np.zeros(3)
+            return self.force_n
         want = np.zeros(3)
         if mag > cfg.deadband_m:
             want = e * (cfg.k_n_per_m * (mag - cfg.deadband_m) / mag)
@@ -127,6 +141,8 @@ class DriftSpring:
     def reset(self) -> None:
         self.force_n = np.zeros(3)
         self.error_device_m = np.zeros(3)
+        self._error_in = None
+        self._error_mag = 0.0
 
 
 class RemoteArm:
@@ -307,6 +323,10 @@ def scene_file(reply: SceneReply, directory: str | None = None) -> str:
     return str(p)
 
 
+#: Arm targets leave the operator's loop through a send thread (see :class:`OperatorEngine`).
+TARGET_THREAD = False
+
+
 class OperatorEngine(Engine):
     """The console's engine for the operator's site (the loop process builds it).
 
@@ -314,7 +334,10 @@ class OperatorEngine(Engine):
     ``impairment`` (an :class:`Impairment` for the emulated robot → operator link, or
     None), ``seed``, ``wait_robot_s`` (how long to wait for the robot's scene, 10),
     ``drift`` (a :class:`DriftConfig`), ``passivity`` (bool, default True),
-    ``link_timeout_s`` (no robot state for this long faults the operator's site, 1).
+    ``link_timeout_s`` (no robot state for this long faults the operator's site, 1),
+    ``target_thread`` (arm targets leave through the endpoint's send thread rather than
+    being put inside the tick: :class:`app.remote.transport.SendThread`; default
+    :data:`TARGET_THREAD`).
     """
 
     scene_is_local = False  # a replica of the robot's scene, fetched again at start
@@ -329,6 +352,7 @@ class OperatorEngine(Engine):
             link,
             impairment=imp if isinstance(imp, Impairment) else None,
             seed=int(remote.get("seed", 0)),
+            target_thread=bool(remote.get("target_thread", TARGET_THREAD)),
         )
         try:
             opts = dict(options)

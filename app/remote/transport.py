@@ -230,12 +230,89 @@ class Inbox:
 
     def drain(self, now_s: float | None = None) -> list[bytes]:
         """Every payload that has arrived (after the emulated link) by ``now_s``."""
+        if self._emulator is None and not self._queue:
+            # The 1 kHz tick drains every inbox and finds it empty nearly always: no lock
+            # then (a deque's length is read atomically; a payload pushed just after is
+            # drained next tick, as it would be had it come a moment later).
+            return []
         with self._lock:
             if self._emulator is not None:
                 return self._emulator.due(self._clock() if now_s is None else now_s)
             out = list(self._queue)
             self._queue.clear()
             return out
+
+
+class SendThread:
+    """Puts payloads on a Zenoh publisher from a thread of its own, so the caller does not.
+
+    One put costs the calling thread ~0.2 ms of CPU on a small VM (Zenoh serialises,
+    routes and writes the socket before it returns), with a tail several times that;
+    the operator's 1 kHz tick sends an arm target every few ticks, so inline those puts
+    are the largest part of its work's tail. Zenoh releases the interpreter lock while
+    it works, so here the tick only appends the payload and wakes the thread, and the
+    put runs on another core. The thread takes the lock back in the loop's slack (its
+    naps), not inside a tick's work.
+
+    Order is kept (one thread, one queue). At most ``maxlen`` payloads wait; when the
+    thread falls that far behind, the oldest are dropped and counted (arm targets: only
+    the newest matters, and the robot drops older sequence numbers anyway). A put that
+    raises is kept and raised by the next :meth:`submit`, so a dead session still
+    faults the caller, one send later.
+    """
+
+    def __init__(self, publisher: Any, name: str = "zenoh-send", maxlen: int = 64) -> None:
+        self._publisher = publisher
+        self._queue: deque[bytes] = deque()
+        self._maxlen = maxlen
+        self._wake = threading.Event()
+        self._closed = False
+        self._error: BaseException | None = None
+        self.sent = 0
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, payload: bytes) -> None:
+        """Queue ``payload`` for the thread (raises the error of a put that failed)."""
+        err = self._error
+        if err is not None:
+            self._error = None
+            raise err
+        if self._closed:
+            raise RuntimeError("the send thread is closed")
+        queue = self._queue
+        if len(queue) >= self._maxlen:
+            queue.popleft()
+            self.dropped += 1
+        queue.append(payload)
+        self._wake.set()
+
+    def _run(self) -> None:
+        queue, wake = self._queue, self._wake
+        while True:
+            wake.wait()
+            wake.clear()
+            while queue:
+                try:
+                    payload = queue.popleft()
+                except IndexError:
+                    break
+                try:
+                    self._publisher.put(payload)
+                    self.sent += 1
+                except Exception as exc:
+                    self._error = exc
+            if self._closed:
+                return
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        """Send what is queued, then stop the thread (before its publisher is undeclared)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._wake.set()
+        self._thread.join(timeout_s)
 
 
 def _payload(sample: Any) -> bytes:
@@ -390,8 +467,10 @@ class OperatorEndpoint(_Endpoint):
         impairment: Impairment | None = None,
         seed: int = 0,
         clock: Clock = time.monotonic,
+        target_thread: bool = False,
     ) -> None:
         super().__init__(config, clock)
+        self._target_sender: SendThread | None = None
         try:
             self.states = Inbox(impairment, seed, clock)
             self.events = Inbox(_reliable(impairment), seed + 1, clock)
@@ -400,6 +479,8 @@ class OperatorEndpoint(_Endpoint):
             self._subscribe(self.keys.state, self.states)
             self._subscribe(self.keys.robot_event, self.events)
             self._start_presence()
+            if target_thread:
+                self._target_sender = SendThread(self._target, "zenoh-send-target")
         except Exception:
             self.close()
             raise
@@ -409,8 +490,23 @@ class OperatorEndpoint(_Endpoint):
         """The robot is there and its subscribers have reached this session."""
         return self.other_alive and bool(self._target.matching_status)
 
+    @property
+    def target_sender(self) -> SendThread | None:
+        """The thread arm targets leave through (None: they are put by the caller)."""
+        return self._target_sender
+
     def send_target(self, payload: bytes) -> None:
-        self._target.put(payload)
+        """Put an arm target: through the send thread when there is one, else at once."""
+        sender = self._target_sender
+        if sender is not None:
+            sender.submit(payload)
+        else:
+            self._target.put(payload)
+
+    def close(self) -> None:
+        if self._target_sender is not None:
+            self._target_sender.close()
+        super().close()
 
     def send_command(self, payload: bytes) -> None:
         self._command.put(payload)
