@@ -46,10 +46,13 @@ and the same link with the task started on the undelayed run's tick
 runs :class:`app.remote.operator_site.OperatorEngine` on the wall clock (its 1 kHz
 deadline scheduler, the simulated Falcon and demo hand), connected over Zenoh to a
 robot site ticking on the wall clock in this process, both through the emulator with
-the case's link; the figure is the loop's lateness p99 over its last second. It is a
-wall-clock figure: it depends on the machine's load, so ``local_lateness_us_p99`` is the
-single-machine console loop's figure measured the same way in the same run, once before
-the operator's loop and once after it.
+the case's link; ``operator_lateness_us_p99`` is the loop's lateness p99 over its last
+second, and beside it the local console's two other lateness figures over the case's run:
+``operator_rate_hz`` and ``operator_late_1ms_pct`` (ticks that started more than 1 ms
+late), with the tick's work in ``lateness_run``. They are wall-clock figures: they
+depend on the machine's load, so ``local_loop`` holds the single-machine console loop's
+figures measured the same way in the same run, once before the operator's loop and
+once after it (``local_lateness_us_p99``: their two lateness p99s).
 """
 
 from __future__ import annotations
@@ -405,18 +408,37 @@ def _robot_loop(
         stop.wait(0.001)
 
 
-def _local_lateness(run_s: float) -> float:
-    """The single-machine console loop's lateness p99 (its default engine, simulated
-    devices) over its last second after ``run_s``: the figure the operator's loop is
-    held to, measured in the same bench run beside it."""
+def _loop_figures(start: dict[str, Any], end: dict[str, Any]) -> dict[str, Any]:
+    """The console's three lateness figures between two loop snapshots (and the tick's
+    work): the last second's lateness p99, the rate and the share of ticks > 1 ms late
+    over the interval, the last second's tick work p50/p99."""
+    a, b = start["loop"], end["loop"]
+    ticks = b["ticks"] - a["ticks"]
+    dt = float(end["t_s"]) - float(start["t_s"])  # the loop's own clock
+    return {
+        "lateness_us_p99": float(b["lateness_us_p99_window"]),
+        "rate_hz": ticks / dt if dt > 0 else 0.0,
+        "late_1ms_pct": 100.0 * (b["late_1ms_ticks"] - a["late_1ms_ticks"]) / max(1, ticks),
+        "tick_us_p50": float(b["step_us_p50"]),
+        "tick_us_p99": float(b["step_us_p99"]),
+    }
+
+
+def _local_lateness(run_s: float) -> dict[str, Any]:
+    """The single-machine console loop (its default engine, simulated devices) over
+    ``run_s`` after a second's warm-up (:func:`_loop_figures`; the lateness p99 is its
+    last second's): the figures the operator's loop is held to, measured in the same
+    bench run beside it."""
     from app.console.loop.process import LoopProcess
     from app.console.settings import Settings as ConsoleSettings
 
     loop = LoopProcess(ConsoleSettings(viser=False).loop_options())
     try:
         loop.start(timeout_s=240.0)
-        time.sleep(1.0 + run_s)
-        return float(loop.snapshot()["loop"]["lateness_us_p99_window"])
+        time.sleep(1.0)
+        first = loop.snapshot()
+        time.sleep(run_s)
+        return _loop_figures(first, loop.snapshot())
     finally:
         loop.stop()
 
@@ -472,12 +494,18 @@ def operator_lateness(
                     break
                 time.sleep(0.1)
                 snap = loop.snapshot()
+            first = loop.snapshot()
             time.sleep(run_s)
             snap = loop.snapshot()
             remote = snap.get("remote", {})
+            figures = _loop_figures(first, snap)
             out.append(
                 {
-                    "operator_lateness_us_p99": float(snap["loop"]["lateness_us_p99_window"]),
+                    "operator_lateness_us_p99": figures["lateness_us_p99"],
+                    "operator_rate_hz": figures["rate_hz"],
+                    "operator_late_1ms_pct": figures["late_1ms_pct"],
+                    "operator_tick_us_p50": figures["tick_us_p50"],
+                    "operator_tick_us_p99": figures["tick_us_p99"],
                     "operator_status": snap.get("status"),
                     "robot_mode_seen": remote.get("robot_mode"),
                     "rtt_ms_seen": remote.get("rtt_ms"),
@@ -609,7 +637,13 @@ def section_remote(opts: Any) -> dict[str, Any]:
     local_after = _local_lateness(lateness_s)
     for row, lr in zip(cases, late, strict=True):
         row["operator_lateness_us_p99"] = lr["operator_lateness_us_p99"]
-        row["local_lateness_us_p99"] = [local_before, local_after]
+        row["operator_rate_hz"] = lr["operator_rate_hz"]
+        row["operator_late_1ms_pct"] = lr["operator_late_1ms_pct"]
+        row["local_lateness_us_p99"] = [
+            local_before["lateness_us_p99"],
+            local_after["lateness_us_p99"],
+        ]
+        row["local_loop"] = [local_before, local_after]
         row["lateness_run"] = lr
     lateness_wall = time.perf_counter() - w0
     return {
