@@ -49,6 +49,8 @@ class FixedWorkEngine(Engine):
 
     The devices are built and opened as usual (so housekeeping and snapshots cost
     what they cost in the real loop) but never exchanged with; the force stays zero.
+    Option ``floor_repeats`` (default 1): the workload runs this many times a tick, for
+    the floor of a bigger tick (the operator's site's, in the remote bench).
     """
 
     def __init__(self, options: Any) -> None:
@@ -58,7 +60,14 @@ class FixedWorkEngine(Engine):
         self._v = rng.normal(size=3)
         self._table: dict[int, float] = {}
         self.floor_acc = 0.0
+        repeats = options.get("floor_repeats", 1)
+        if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100:
+            raise ValueError(
+                f"floor_repeats: must be a whole number from 1 to 100, got {repeats!r}"
+            )
+        self.repeats = repeats
 
     def tick(self, now_s: float, dt_s: float) -> None:
         self.t_s = now_s
-        self.floor_acc = fixed_tick_work(self._a, self._v, self._table)
+        for _ in range(self.repeats):
+            self.floor_acc = fixed_tick_work(self._a, self._v, self._table)

@@ -52,7 +52,10 @@ second, and beside it the local console's two other lateness figures over the ca
 late), with the tick's work in ``lateness_run``. They are wall-clock figures: they
 depend on the machine's load, so ``local_loop`` holds the single-machine console loop's
 figures measured the same way in the same run, once before the operator's loop and
-once after it (``local_lateness_us_p99``: their two lateness p99s).
+once after it (``local_lateness_us_p99``: their two lateness p99s). ``floor_2x`` is the
+machine's floor for a tick of the operator's size (:func:`floor_lateness`: the fixed
+workload of :mod:`app.bench.floor` twice a tick, the operator's tick being about twice
+the local one's), read the same way once per case: a reference that judges nothing.
 """
 
 from __future__ import annotations
@@ -443,6 +446,42 @@ def _local_lateness(run_s: float) -> dict[str, Any]:
         loop.stop()
 
 
+def floor_lateness(windows: int, run_s: float, repeats: int = 2) -> list[dict[str, Any]]:
+    """The machine's floor for a tick of the operator's size: the console's loop process
+    with :class:`app.bench.floor.FixedWorkEngine` running its fixed workload ``repeats``
+    times a tick, read ``windows`` times in a row exactly as each operator case is (a
+    second of warm-up once, then :func:`_loop_figures` over each ``run_s``). A reference
+    beside the cases: it judges nothing."""
+    from app.bench.floor import FLOOR_VERSION
+    from app.bench.loop import FLOOR_ENGINE
+    from app.console.loop.process import LoopProcess
+    from app.console.settings import Settings as ConsoleSettings
+
+    options = {
+        **ConsoleSettings(viser=False).loop_options(),
+        "engine": FLOOR_ENGINE,
+        "floor_repeats": repeats,
+    }
+    loop = LoopProcess(options)
+    out: list[dict[str, Any]] = []
+    try:
+        loop.start(timeout_s=240.0)
+        time.sleep(1.0)
+        for _ in range(windows):
+            first = loop.snapshot()
+            time.sleep(run_s)
+            out.append(
+                {
+                    **_loop_figures(first, loop.snapshot()),
+                    "repeats": repeats,
+                    "floor_version": FLOOR_VERSION,
+                }
+            )
+        return out
+    finally:
+        loop.stop()
+
+
 def operator_lateness(
     rtts_ms: tuple[float, ...], jitter_pct: float, loss_pct: float, seed: int, run_s: float
 ) -> list[dict[str, Any]]:
@@ -634,6 +673,7 @@ def section_remote(opts: Any) -> dict[str, Any]:
     late = operator_lateness(
         tuple(float(r) for r in RTTS_MS), JITTER_PCT, LOSS_PCT, base, lateness_s
     )
+    floor_2x = floor_lateness(len(RTTS_MS), lateness_s, repeats=2)
     local_after = _local_lateness(lateness_s)
     for row, lr in zip(cases, late, strict=True):
         row["operator_lateness_us_p99"] = lr["operator_lateness_us_p99"]
@@ -655,6 +695,7 @@ def section_remote(opts: Any) -> dict[str, Any]:
         "settle_s": SETTLE_S,
         "lateness_run_s": lateness_s,
         "lateness_seconds_wall": lateness_wall,
+        "floor_2x": floor_2x,
         "energy_min_j_worst": min(c["energy_min_j"] for c in cases),
         "collisions_total": sum(c["collisions"] for c in cases),
         "hand": "the simulated person (drivers.sim.person) on the corridor task",

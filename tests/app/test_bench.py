@@ -328,3 +328,41 @@ def test_the_loop_section_runs_the_floor_in_the_same_loop_process() -> None:
     fig = bench_loop.bench_loop(duration_s=0.5, engine=bench_loop.FLOOR_ENGINE)
     assert fig["status"] == "running" and fig["ticks"] > 0
     assert bench_loop.FLOOR_ENGINE in fig["process"]
+
+
+def test_the_floor_engine_repeats_its_workload_when_asked_and_refuses_bad_counts() -> None:
+    from app.bench import floor as floor_mod
+    from app.bench.floor import FixedWorkEngine
+    from app.console.settings import Settings
+
+    calls: list[int] = []
+    real = floor_mod.fixed_tick_work
+
+    def counted(*a: Any) -> float:
+        calls.append(1)
+        return real(*a)
+
+    options = Settings(viser=False).loop_options()
+    engine = FixedWorkEngine({**options, "floor_repeats": 3})
+    try:
+        floor_mod.fixed_tick_work = counted  # type: ignore[assignment]
+        engine.tick(1e-3, 1e-3)
+        engine.tick(2e-3, 1e-3)
+    finally:
+        floor_mod.fixed_tick_work = real  # type: ignore[assignment]
+        engine.safe_stop()
+    assert len(calls) == 6
+    for bad in (0, 101, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="floor_repeats"):
+            FixedWorkEngine({**options, "floor_repeats": bad})
+
+
+def test_the_remote_sections_floor_runs_the_loop_process_once_per_window() -> None:
+    from app.bench.remote import floor_lateness
+
+    rows = floor_lateness(2, 0.4, repeats=2)
+    assert len(rows) == 2
+    for row in rows:
+        assert row["repeats"] == 2 and row["floor_version"] >= 1
+        assert 0.0 < row["rate_hz"] < 2000.0 and 0.0 <= row["late_1ms_pct"] <= 100.0
+        assert row["tick_us_p99"] >= row["tick_us_p50"] > 0.0
