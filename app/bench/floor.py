@@ -54,17 +54,17 @@ class FixedWorkEngine(Engine):
     """
 
     def __init__(self, options: Any) -> None:
+        repeats = options.get("floor_repeats", 1)
+        if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100:
+            raise ValueError(
+                f"floor_repeats: must be a whole number from 1 to 100, got {repeats!r}"
+            )
         super().__init__(options)
         rng = np.random.default_rng(1)
         self._a = rng.normal(size=(3, 3))
         self._v = rng.normal(size=3)
         self._table: dict[int, float] = {}
         self.floor_acc = 0.0
-        repeats = options.get("floor_repeats", 1)
-        if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100:
-            raise ValueError(
-                f"floor_repeats: must be a whole number from 1 to 100, got {repeats!r}"
-            )
         self.repeats = repeats
 
     def tick(self, now_s: float, dt_s: float) -> None:
