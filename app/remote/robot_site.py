@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from app.remote.check_kernel import CompiledCheck
 from app.remote.messages import (
     ArmTarget,
     EStop,
@@ -48,6 +49,7 @@ from app.remote.messages import (
 from app.remote.robot_gate import GateConfig, RobotGate
 from app.remote.transport import RobotEndpoint
 from core.geometry import CollisionWorld, Scene
+from core.geometry.distance import HIT
 from core.kinematics import ArmGeometry, forward
 from core.safety import ArmGuardConfig
 from drivers.base import ArmDevice, FloatArray
@@ -91,11 +93,26 @@ class PoseCheck:
         self.world = CollisionWorld(scene)
         self.margin_m = float(margin_m)
         self.halvings = int(halvings)
+        self._reach_m = self.margin_m + 1e-3
+        self._compiled: CompiledCheck | None = None
+        if self.world.compiled:
+            self._compiled = CompiledCheck(geom, self.world, self._reach_m)
+            home = np.asarray(geom.q_home, dtype=np.float64)
+            self.limit(home, home)  # compiles (or loads) the kernel now, not inside a tick
 
     def clearance_m(self, q_rad: FloatArray) -> float:
         """The arm's smallest signed distance to an obstacle at ``q_rad`` (inf: none near)."""
         pose = forward(self.geom, q_rad)
-        prox = self.world.query(pose.segments_in_base, pose.radii_m, self.margin_m + 1e-3)
+        seg = pose.segments_in_base
+        world = self.world
+        if world.compiled and math.isfinite(float(seg.sum())):
+            # The operator's replica runs this up to eight times per target it sends,
+            # inside its 1 kHz tick: the compiled pass's rows straight from the world's
+            # buffer (the same kernel on the same inputs as query, so the same
+            # distances), without validating again or building a Proximity.
+            n = world.query_into(seg, pose.radii_m, self._reach_m, (1 << seg.shape[0]) - 1)
+            return float(world.hits[:n, HIT.distance].min()) if n else math.inf
+        prox = world.query(seg, pose.radii_m, self._reach_m)  # validates: raises on NaN
         return float(prox.signed_distance_m.min()) if len(prox) else math.inf
 
     def refuses(self, q_rad: FloatArray) -> bool:
@@ -105,6 +122,23 @@ class PoseCheck:
     def limit(self, q_from_rad: FloatArray, q_to_rad: FloatArray) -> tuple[FloatArray, bool]:
         """The part of the step ``q_from -> q_to`` the arm may take; True when cut short."""
         q_to = np.asarray(q_to_rad, dtype=np.float64)
+        compiled = self._compiled
+        if compiled is not None:
+            q_from = np.ascontiguousarray(q_from_rad, dtype=np.float64)
+            if (
+                q_to.shape == (3,) == q_from.shape
+                and math.isfinite(sum(q_to.tolist()) + sum(q_from.tolist()))
+                and compiled.hits is self.world.hits
+            ):
+                # The same steps as below in one compiled call (app.remote.check_kernel).
+                code = compiled.limit(
+                    q_from, np.ascontiguousarray(q_to), self.margin_m, self.halvings
+                )
+                if code == 0:
+                    return q_to, False
+                if code == 2:
+                    return q_from, True
+                return compiled.out.copy(), True
         c_to = self.clearance_m(q_to)
         if c_to >= self.margin_m:
             return q_to, False

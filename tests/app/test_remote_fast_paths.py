@@ -13,6 +13,7 @@ import math
 import threading
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -159,3 +160,91 @@ def test_an_empty_inbox_drains_to_nothing_and_a_push_shows_next_drain() -> None:
     pusher.join()
     assert got == [bytes([n]) for n in range(100)]
     assert inbox.drain() == [] and inbox.received == 100
+
+
+def _validated_clearance(check, q) -> float:
+    """PoseCheck.clearance_m as it was: the validated query and its Proximity."""
+    from core.kinematics import forward
+
+    pose = forward(check.geom, q)
+    prox = check.world.query(pose.segments_in_base, pose.radii_m, check.margin_m + 1e-3)
+    return float(prox.signed_distance_m.min()) if len(prox) else math.inf
+
+
+def _mesh_scene():
+    from pathlib import Path
+
+    from core.geometry import MeshShape, Obstacle, Scene
+
+    stl = Path(__file__).resolve().parents[1] / "data" / "box_01_02_03.stl"
+    box = Obstacle("box", MeshShape.from_file(stl), np.array([0.22, 0.0, 0.12]), np.eye(3), 0.02)
+    return Scene("mesh", (box,), 0.02)
+
+
+@pytest.mark.parametrize("scene_name", ["corridor", "demo", "empty", "mesh"])
+def test_the_target_checks_clearance_is_the_validated_querys(scene_name: str) -> None:
+    from app.remote.robot_site import PoseCheck
+    from core.geometry import Scene
+    from core.kinematics import ArmGeometry
+
+    geom = ArmGeometry.default()
+    scene = _mesh_scene() if scene_name == "mesh" else Scene.builtin(scene_name)
+    check = PoseCheck(geom, scene, margin_m=0.005)
+    assert check.world.compiled == (scene_name != "mesh")
+    rng = np.random.default_rng(7)
+    home = np.asarray(geom.q_home, dtype=np.float64)
+    near = 0
+    for _ in range(600):
+        q = home + rng.normal(scale=0.7, size=3)
+        want = _validated_clearance(check, q)
+        assert check.clearance_m(q) == want
+        near += math.isfinite(want)
+    if scene_name in ("corridor", "demo", "mesh"):
+        assert near > 20  # poses within reach of an obstacle were among them
+    with pytest.raises(ValueError, match="finite"):
+        check.clearance_m(np.array([math.nan, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("scene_name", ["corridor", "demo", "empty"])
+def test_the_compiled_target_check_takes_the_python_paths_steps_to_the_bit(
+    scene_name: str,
+) -> None:
+    from app.remote.robot_site import PoseCheck
+    from core.geometry import Scene
+    from core.kinematics import ArmGeometry
+
+    geom = ArmGeometry.default()
+    scene = Scene.builtin(scene_name)
+    fast = PoseCheck(geom, scene, margin_m=0.005)
+    plain = PoseCheck(geom, scene, margin_m=0.005)
+    plain._compiled = None  # the Python path: clearances one by one, the bisection here
+    assert fast._compiled is not None
+    rng = np.random.default_rng(11)
+    home = np.asarray(geom.q_home, dtype=np.float64)
+    outcomes: set[tuple[bool, bool]] = set()
+    for i in range(1500):
+        q_from = home + rng.normal(scale=0.6, size=3)
+        # Short steps (as the replica sends them) and long ones, some ending at the start.
+        q_to = q_from + rng.normal(scale=0.05 if i % 2 else 0.6, size=3) * (i % 7 != 0)
+        got, got_cut = fast.limit(q_from, q_to)
+        want, want_cut = plain.limit(q_from, q_to)
+        assert got_cut == want_cut
+        assert np.asarray(got).tobytes() == np.asarray(want).tobytes()
+        outcomes.add((want_cut, bool(np.array_equal(want, q_from))))
+    if scene_name != "empty":
+        # Steps taken whole, cut short, and refused at their start were all among them.
+        assert {(False, False), (True, False), (True, True)} <= outcomes
+
+
+def test_the_compiled_target_check_leaves_bad_input_to_the_validated_path() -> None:
+    from app.remote.robot_site import PoseCheck
+    from core.geometry import Scene
+    from core.kinematics import ArmGeometry
+
+    geom = ArmGeometry.default()
+    check = PoseCheck(geom, Scene.builtin("corridor"), margin_m=0.005)
+    home = np.asarray(geom.q_home, dtype=np.float64)
+    with pytest.raises(ValueError, match="finite"):
+        check.limit(home, np.array([math.nan, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="shape"):
+        check.limit(home, np.zeros(4))
