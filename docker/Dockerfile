@@ -27,9 +27,11 @@ WORKDIR /home/fuzzyforce
 
 # numba compiles the 1 kHz kernels once and keeps them on disk. The installed
 # package is root's, so the cache lives in the user's home; building an Engine here
-# compiles everything the loop uses, so the container starts in seconds.
+# compiles everything the loop uses, and a PoseCheck the two-site target check (the
+# robot's site and the operator's replica), so the container starts in seconds.
 ENV NUMBA_CACHE_DIR=/home/fuzzyforce/.cache/numba
-RUN python -c "from app.console.loop.engine import Engine; from app.console.settings import Settings; Engine(Settings(viser=False).loop_options()).close()"
+RUN python -c "from app.console.loop.engine import Engine; from app.console.settings import Settings; Engine(Settings(viser=False).loop_options()).close()" \
+ && python -c "from app.remote.robot_site import PoseCheck; from core.geometry import Scene; from core.kinematics import ArmGeometry; PoseCheck(ArmGeometry.default(), Scene.builtin('corridor'), 0.005)"
 
 # 8000: the console. FastAPI also proxies the viser view under /viser/, so this
 # one port is all a browser needs; viser itself listens on 8080 inside.
