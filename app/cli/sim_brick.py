@@ -8,6 +8,7 @@ and the console reaches it with the arm spec ``socket:127.0.0.1:2727``.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 
@@ -52,6 +53,12 @@ def run(args: argparse.Namespace, stop: threading.Event | None = None) -> int:
         print(f"sim-brick: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 1
     waiter = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C and SIGTERM stop it cleanly, as they do `serve` and the two-site roles,
+        # also when it was started where SIGINT is ignored (a shell's background job,
+        # where Python installs no KeyboardInterrupt of its own).
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, lambda *_: waiter.set())
     print(
         f"simulated NXT brick ({args.link}) on {args.host}:{server.port}; "
         f"arm spec socket:{args.host}:{server.port}. Ctrl-C stops.",

@@ -130,3 +130,36 @@ def test_console_drives_the_simulated_brick_through_nxt_python(brick_port: int) 
         out = _stop(serve)
     assert serve.returncode == 0, out
     assert out.count("http://") == 1, out  # one URL printed
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_sim_brick_stops_on_ctrl_c_or_sigterm_even_where_sigint_was_ignored(signum: int) -> None:
+    # A shell's background job starts with SIGINT ignored, and Python then raises no
+    # KeyboardInterrupt; the command must still stop on Ctrl-C (and on SIGTERM, what
+    # a process manager sends), cleanly, with its closing line.
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "sim-brick", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    try:
+        assert proc.stdout is not None
+        first = proc.stdout.readline().decode()
+        assert "Ctrl-C stops" in first, first
+        t0 = time.monotonic()
+        proc.send_signal(signum)
+        code = proc.wait(10.0)
+        assert time.monotonic() - t0 < 5.0
+        rest = proc.stdout.read().decode()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5.0)
+        if proc.stdout is not None:
+            proc.stdout.close()
+    assert code == 0
+    assert "sim-brick: stopped after 0 client(s)" in rest, rest
