@@ -248,3 +248,25 @@ def test_the_compiled_target_check_leaves_bad_input_to_the_validated_path() -> N
         check.limit(home, np.array([math.nan, 0.0, 0.0]))
     with pytest.raises(ValueError, match="shape"):
         check.limit(home, np.zeros(4))
+
+
+def test_the_compiled_check_is_compiled_when_the_check_is_built_not_in_a_tick() -> None:
+    # The operator's engine builds its PoseCheck before the loop ticks; a first call
+    # that compiled inside a tick would stall the 1 kHz loop for seconds.
+    from app.remote import check_kernel
+    from app.remote.robot_site import PoseCheck
+    from core.geometry import Scene
+    from core.kinematics import ArmGeometry
+
+    geom = ArmGeometry.default()
+    check = PoseCheck(geom, Scene.builtin("corridor"), margin_m=0.005)
+    signatures = getattr(check_kernel.limit_kernel, "signatures", None)
+    if signatures is None:
+        pytest.skip("numba is not in use: nothing is compiled")
+    assert len(signatures) >= 1
+    before = list(signatures)
+    # What the replica passes: its last target and the new one, float64 arrays.
+    home = np.asarray(geom.q_home, dtype=np.float64)
+    check.limit(home.copy(), np.asarray([0.1, 0.2, -0.3]) + home)
+    check.limit(np.asarray(home.tolist()), [0.0, 0.1, 0.2])
+    assert list(check_kernel.limit_kernel.signatures) == before  # nothing new to compile
