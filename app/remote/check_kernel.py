@@ -102,22 +102,44 @@ limit_kernel = compile_kernel(_limit_py)
 
 
 class CompiledCheck:
-    """The buffers one :class:`PoseCheck` hands the kernel (its world's, and a pose buffer)."""
+    """The buffers one :class:`PoseCheck` hands the kernels (its world's, and a pose buffer).
+
+    The world's buffers are taken again whenever the world has replaced them (a query
+    for more components than it had room for grows them).
+    """
 
     def __init__(self, geom: Any, world: Any, reach_m: float) -> None:
+        self.world = world
         world._room_for(3)
-        (
-            self.reach, self.table, self.row_object, self.blend_m, self.cover_m, self.hits,
-            self.rows_scratch, self.group_scratch, self.float_scratch, self.counts,
-        ) = world.kernel_buffers()  # fmt: skip
+        self._take_buffers()
         self.g = geom.packed
         self.radii = np.ascontiguousarray(geom._radii, dtype=np.float64)
         self.reach_m = float(reach_m)
         self.pose = np.empty(POSE_OUT.size)
         self.out = np.empty(3)
 
+    def _take_buffers(self) -> None:
+        (
+            self.reach, self.table, self.row_object, self.blend_m, self.cover_m, self.hits,
+            self.rows_scratch, self.group_scratch, self.float_scratch, self.counts,
+        ) = self.world.kernel_buffers()  # fmt: skip
+
+    def clearance(self, q: Any) -> float:
+        """The clearance at (3,) finite float64 joint angles ``q`` (inf: no obstacle near)."""
+        if self.hits is not self.world.hits:
+            self._take_buffers()
+        return float(
+            _clearance(
+                self.g, q[0], q[1], q[2], self.pose, self.radii, self.reach_m, self.reach,
+                self.table, self.row_object, self.blend_m, self.cover_m, self.hits,
+                self.rows_scratch, self.group_scratch, self.float_scratch, self.counts,
+            )
+        )  # fmt: skip
+
     def limit(self, q_from: Any, q_to: Any, margin_m: float, halvings: int) -> int:
-        """Run the kernel on (3,) float64 arrays; the result lands in :attr:`out`."""
+        """Run the kernel on (3,) finite float64 arrays; the result lands in :attr:`out`."""
+        if self.hits is not self.world.hits:
+            self._take_buffers()
         return int(
             limit_kernel(
                 self.g, q_from, q_to, margin_m, halvings, self.out, self.pose, self.radii,

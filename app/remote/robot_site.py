@@ -49,7 +49,6 @@ from app.remote.messages import (
 from app.remote.robot_gate import GateConfig, RobotGate
 from app.remote.transport import RobotEndpoint
 from core.geometry import CollisionWorld, Scene
-from core.geometry.distance import HIT
 from core.kinematics import ArmGeometry, forward
 from core.safety import ArmGuardConfig
 from drivers.base import ArmDevice, FloatArray
@@ -98,21 +97,19 @@ class PoseCheck:
         if self.world.compiled:
             self._compiled = CompiledCheck(geom, self.world, self._reach_m)
             home = np.asarray(geom.q_home, dtype=np.float64)
-            self.limit(home, home)  # compiles (or loads) the kernel now, not inside a tick
+            # Compiles (or loads) the kernels now, not inside a tick.
+            self.clearance_m(home)
+            self.limit(home, home)
 
     def clearance_m(self, q_rad: FloatArray) -> float:
         """The arm's smallest signed distance to an obstacle at ``q_rad`` (inf: none near)."""
+        compiled = self._compiled
+        if compiled is not None:
+            q = np.asarray(q_rad, dtype=np.float64)
+            if q.shape == (3,) and math.isfinite(sum(q.tolist())):
+                return compiled.clearance(q)  # the compiled pass (app.remote.check_kernel)
         pose = forward(self.geom, q_rad)
-        seg = pose.segments_in_base
-        world = self.world
-        if world.compiled and math.isfinite(float(seg.sum())):
-            # The operator's replica runs this up to eight times per target it sends,
-            # inside its 1 kHz tick: the compiled pass's rows straight from the world's
-            # buffer (the same kernel on the same inputs as query, so the same
-            # distances), without validating again or building a Proximity.
-            n = world.query_into(seg, pose.radii_m, self._reach_m, (1 << seg.shape[0]) - 1)
-            return float(world.hits[:n, HIT.distance].min()) if n else math.inf
-        prox = world.query(seg, pose.radii_m, self._reach_m)  # validates: raises on NaN
+        prox = self.world.query(pose.segments_in_base, pose.radii_m, self._reach_m)
         return float(prox.signed_distance_m.min()) if len(prox) else math.inf
 
     def refuses(self, q_rad: FloatArray) -> bool:
@@ -125,10 +122,8 @@ class PoseCheck:
         compiled = self._compiled
         if compiled is not None:
             q_from = np.ascontiguousarray(q_from_rad, dtype=np.float64)
-            if (
-                q_to.shape == (3,) == q_from.shape
-                and math.isfinite(sum(q_to.tolist()) + sum(q_from.tolist()))
-                and compiled.hits is self.world.hits
+            if q_to.shape == (3,) == q_from.shape and math.isfinite(
+                sum(q_to.tolist()) + sum(q_from.tolist())
             ):
                 # The same steps as below in one compiled call (app.remote.check_kernel).
                 code = compiled.limit(
