@@ -427,23 +427,33 @@ def _loop_figures(start: dict[str, Any], end: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _loop_windows(options: dict[str, Any], windows: int, run_s: float) -> list[dict[str, Any]]:
+    """The console's loop process with ``options``: a second of warm-up, then
+    :func:`_loop_figures` over each of ``windows`` intervals of ``run_s`` in a row."""
+    from app.console.loop.process import LoopProcess
+
+    loop = LoopProcess(options)
+    out: list[dict[str, Any]] = []
+    try:
+        loop.start(timeout_s=240.0)
+        time.sleep(1.0)
+        for _ in range(windows):
+            first = loop.snapshot()
+            time.sleep(run_s)
+            out.append(_loop_figures(first, loop.snapshot()))
+        return out
+    finally:
+        loop.stop()
+
+
 def _local_lateness(run_s: float) -> dict[str, Any]:
     """The single-machine console loop (its default engine, simulated devices) over
     ``run_s`` after a second's warm-up (:func:`_loop_figures`; the lateness p99 is its
     last second's): the figures the operator's loop is held to, measured in the same
     bench run beside it."""
-    from app.console.loop.process import LoopProcess
     from app.console.settings import Settings as ConsoleSettings
 
-    loop = LoopProcess(ConsoleSettings(viser=False).loop_options())
-    try:
-        loop.start(timeout_s=240.0)
-        time.sleep(1.0)
-        first = loop.snapshot()
-        time.sleep(run_s)
-        return _loop_figures(first, loop.snapshot())
-    finally:
-        loop.stop()
+    return _loop_windows(ConsoleSettings(viser=False).loop_options(), 1, run_s)[0]
 
 
 def floor_lateness(windows: int, run_s: float, repeats: int = 2) -> list[dict[str, Any]]:
@@ -454,7 +464,6 @@ def floor_lateness(windows: int, run_s: float, repeats: int = 2) -> list[dict[st
     beside the cases: it judges nothing."""
     from app.bench.floor import FLOOR_VERSION
     from app.bench.loop import FLOOR_ENGINE
-    from app.console.loop.process import LoopProcess
     from app.console.settings import Settings as ConsoleSettings
 
     options = {
@@ -462,24 +471,10 @@ def floor_lateness(windows: int, run_s: float, repeats: int = 2) -> list[dict[st
         "engine": FLOOR_ENGINE,
         "floor_repeats": repeats,
     }
-    loop = LoopProcess(options)
-    out: list[dict[str, Any]] = []
-    try:
-        loop.start(timeout_s=240.0)
-        time.sleep(1.0)
-        for _ in range(windows):
-            first = loop.snapshot()
-            time.sleep(run_s)
-            out.append(
-                {
-                    **_loop_figures(first, loop.snapshot()),
-                    "repeats": repeats,
-                    "floor_version": FLOOR_VERSION,
-                }
-            )
-        return out
-    finally:
-        loop.stop()
+    return [
+        {**figures, "repeats": repeats, "floor_version": FLOOR_VERSION}
+        for figures in _loop_windows(options, windows, run_s)
+    ]
 
 
 def operator_lateness(
