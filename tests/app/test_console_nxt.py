@@ -27,13 +27,14 @@ pytestmark = [pytest.mark.server, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _start(*args: str) -> subprocess.Popen[bytes]:
+def _start(*args: str, preexec_fn: Any = None) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "app.cli", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        preexec_fn=preexec_fn,
     )
 
 
@@ -137,13 +138,12 @@ def test_sim_brick_stops_on_ctrl_c_or_sigterm_even_where_sigint_was_ignored(sign
     # A shell's background job starts with SIGINT ignored, and Python then raises no
     # KeyboardInterrupt; the command must still stop on Ctrl-C (and on SIGTERM, what
     # a process manager sends), cleanly, with its closing line.
-    port = free_port()
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "sim-brick", "--host", "127.0.0.1", "--port", str(port)],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    proc = _start(
+        "sim-brick",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(free_port()),
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )
     try:
@@ -154,12 +154,7 @@ def test_sim_brick_stops_on_ctrl_c_or_sigterm_even_where_sigint_was_ignored(sign
         proc.send_signal(signum)
         code = proc.wait(10.0)
         assert time.monotonic() - t0 < 5.0
-        rest = proc.stdout.read().decode()
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(5.0)
-        if proc.stdout is not None:
-            proc.stdout.close()
+        rest = _stop(proc)  # the rest of its output (it has exited unless a check failed)
     assert code == 0
     assert "sim-brick: stopped after 0 client(s)" in rest, rest
